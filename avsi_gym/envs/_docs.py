@@ -1,0 +1,63 @@
+"""Docstring tables shared by the env modules (one source for the three envs)."""
+
+ARM_ACTION_TABLE = """
+| index | action (per driven arm)      | range   | maps to                                                        |
+|-------|------------------------------|---------|----------------------------------------------------------------|
+| 0-2   | tip translation x, y, z      | [-1, 1] | world-frame setpoint step of `a * max_speed * control_dt` (m)  |
+| 3-5   | tip rotation vector x, y, z  | [-1, 1] | world-frame rotation of `a * max_angular_speed * control_dt` (rad) |
+| 6     | jaw                          | [-1, 1] | jaw angle goal: -1 closed (-20 deg) ... +1 open (60 deg), rate-limited |
+
+Values outside [-1, 1] are clipped; NaN or infinite values raise `ValueError`.
+The setpoint stays inside the arm's workspace box and within 5 mm of the
+measured tip (the dVRK faults rather than winding up tracking error). With the
+defaults, `max_speed` = 0.02 m/s, `max_angular_speed` = 1 rad/s and
+`control_dt` = 0.04 s.
+"""
+
+OBSERVATION_TABLE = """
+| index | observation                     | unit | frame  | source |
+|-------|---------------------------------|------|--------|--------|
+| 0-2   | rim circle centre `c_p`         | m    | world  | perception, once at reset |
+| 3-5   | rim circle unit normal `c_n`    | -    | world  | perception (toward the camera) |
+| 6     | rim circle radius `r`           | m    | -      | perception |
+| 7-9   | grasp point `g`                 | m    | world  | grasp plan: on the circle, equidistant from the fixed points, long arc |
+| 10-12 | fixed (holder) point 1          | m    | world  | perception |
+| 13-15 | fixed (holder) point 2          | m    | world  | perception |
+| 16    | rim found                       | 0/1  | -      | perception |
+| 17-19 | PSM1 tip position               | m    | world  | arm kinematics (includes calibration error) |
+| 20-23 | PSM1 tip orientation quaternion | -    | world  | (w, x, y, z), w >= 0 |
+| 24    | PSM1 jaw angle                  | rad  | -      | measured |
+| 25-27 | PSM2 tip position               | m    | world  | arm kinematics (includes calibration error) |
+| 28-31 | PSM2 tip orientation quaternion | -    | world  | (w, x, y, z), w >= 0; PSM2's tip frame is the shunt's |
+| 32    | PSM2 jaw angle                  | rad  | -      | measured |
+| 33-35 | stage one-hot                   | -    | -      | dilation, insertion, release |
+| 36    | shunt outer diameter            | m    | -      | known to the robot |
+| 37    | elapsed time / time limit       | -    | -      | in [0, 1] |
+"""
+
+INFO_TABLE = """
+| key            | meaning |
+|----------------|---------|
+| `is_success`   | the paper's success (set when the episode ends) |
+| `failure_mode` | `"D"` dilation failure, `"S"` shunt insertion failure, `None` |
+| `trial_time_s` | simulated seconds since the end of the reset settle |
+| `stage`        | `"dilation"`, `"insertion"` or `"release"` |
+| `peak_strain`  | largest engineering strain of any vessel wall edge so far |
+| `sim_unstable` | the physics diverged; the episode was truncated |
+| `rim_grasped`, `shunt_held`, `dilation_pull_m`, `contacts`, `events`, `outcome` | diagnostics |
+"""
+
+CONSTRUCTOR_TABLE = """
+| argument           | default    | meaning |
+|--------------------|------------|---------|
+| `shunt_od_mm`      | 14.0       | shunt outer diameter, 4-15 mm (paper: 8, 14) |
+| `vessel_angle_deg` | 0.0        | vessel tilt about world x, 0-45 deg (paper: 0, 15, 30) |
+| `perception`       | `"oracle"` | `"oracle"`: the true rim seen through the documented depth noise |
+| `randomize`        | False      | domain randomisation: angle U(0, 30) deg, OD U(8, 14) mm, latex stiffness x U(0.8, 1.25), friction x U(0.8, 1.2) |
+| `noise`            | True       | the paper's error sources: depth noise, arm calibration, rim irregularity, holder jitter |
+| `render_mode`      | None       | `"rgb_array"`, `"depth_array"` (metres) or `"rgbd_tuple"` from the paper's camera |
+| `width`, `height`  | 320, 200   | render resolution |
+| `control_dt`       | 0.04       | seconds per `step` (physics runs at 2 ms) |
+| `time_limit_s`     | per env    | simulated seconds before truncation |
+| `scene`            | None       | a full `avsi_gym.scene.SceneSpec` to start from |
+"""

@@ -1,0 +1,383 @@
+"""The shared base of the AVSI envs: scene sampling, arm actions, stages, outcome.
+
+The three registered envs differ only in which arms the agent drives, where the
+episode starts and when it ends; see their modules for the full docstrings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, replace
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT, STAGES, matrix_to_quat
+from avsi_gym.motion import ARM_ACTION_DIM, Phase, PhaseSequencer, Waypoint, action_to_jaw, dilation_phases, jaw_to_action
+from avsi_gym.outcome import shunt_enclosure
+from avsi_gym.perception.oracle import OraclePerception, RimEstimate
+from avsi_gym.scene.builder import camera_pose
+from avsi_gym.scene.spec import DEG, MM, NoiseSpec, SceneSpec, ShuntSpec, VesselSpec
+from avsi_gym.scene.vessel import RimIrregularity
+from avsi_gym.sim import AVSISim, SimUnstable
+
+ARMS = ("psm1", "psm2")
+PERCEPTION_MODES = ("oracle",)
+DILATION_SUCCESS_FRACTION = 0.5
+"""A dilation counts (no failure D) when the grasped rim point has moved out by
+at least this fraction of the paper's 2/3-diameter pull and was still held
+when the shunt was released."""
+SETTLE_S = 0.3
+"""Simulated seconds the scene settles after reset (holders pre-strain the rim)."""
+FINAL_SETTLE_S = 0.5
+"""Simulated seconds the scene settles after both arms retract, before the verdict."""
+RETRACT_LIFT = 15.0 * MM
+
+
+class AVSIEnv(gym.Env):
+    """Base class; use ``gym.make("AVSI/...")`` with one of the registered ids."""
+
+    metadata = {"render_modes": ["rgb_array", "depth_array", "rgbd_tuple"], "render_fps": 25}
+    task: str = "full"  # "dilation", "insertion" or "full"
+    active_arms: tuple[str, ...] = ARMS
+    default_time_limit_s: float = 30.0
+
+    def __init__(
+        self,
+        shunt_od_mm: float = 14.0,
+        vessel_angle_deg: float = 0.0,
+        perception: str = "oracle",
+        randomize: bool = False,
+        noise: bool = True,
+        render_mode: str | None = None,
+        width: int | None = None,
+        height: int | None = None,
+        control_dt: float = 0.04,
+        time_limit_s: float | None = None,
+        dilate: bool = True,
+        scene: SceneSpec | None = None,
+    ) -> None:
+        if perception not in PERCEPTION_MODES:
+            raise ValueError(f"perception must be one of {PERCEPTION_MODES}, got {perception!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
+        base = scene or SceneSpec()
+        camera = replace(base.camera, width=width or base.camera.width, height=height or base.camera.height)
+        self.base_scene = replace(
+            base,
+            shunt=replace(base.shunt, outer_diameter=float(shunt_od_mm) * MM),
+            vessel_angle=float(vessel_angle_deg) * DEG,
+            camera=camera,
+        )  # validates the ranges
+        self.noise = NoiseSpec() if noise else NoiseSpec().disabled()
+        self.perception_mode = perception
+        self.randomize = bool(randomize)
+        self.render_mode = render_mode
+        self.control_dt = float(control_dt)
+        self.frame_skip = int(round(self.control_dt / self.base_scene.timestep))
+        if self.frame_skip < 1 or abs(self.frame_skip * self.base_scene.timestep - self.control_dt) > 1e-9:
+            raise ValueError("control_dt must be a whole multiple of the physics timestep")
+        self.metadata = {**self.metadata, "render_fps": int(round(1.0 / self.control_dt))}
+        self.time_limit_s = float(time_limit_s or self.default_time_limit_s)
+        self.dilate = bool(dilate)
+        n_act = ARM_ACTION_DIM * len(self.active_arms)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(n_act,), dtype=np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float64)
+        self.sim: AVSISim | None = None
+        self._renderer: mujoco.Renderer | None = None
+        self._renderer_model: mujoco.MjModel | None = None
+
+    # ------------------------------------------------------------------ reset
+    def _sample_scene(self, rng: np.random.Generator) -> SceneSpec:
+        spec = self.base_scene
+        if not self.randomize:
+            return spec
+        vessel = spec.vessel
+        vessel = replace(
+            vessel,
+            young=vessel.young * rng.uniform(0.8, 1.25),
+            friction=vessel.friction * rng.uniform(0.8, 1.2),
+        )
+        shunt = replace(spec.shunt, outer_diameter=rng.uniform(8.0, 14.0) * MM)
+        return replace(spec, vessel=vessel, shunt=shunt, vessel_angle=rng.uniform(0.0, 30.0) * DEG)
+
+    def _sample_errors(self, rng: np.random.Generator) -> dict[str, Any]:
+        n = self.noise
+        if not n.enabled:
+            return {"irregularity": None, "holder_offsets": None, "calibration_offsets": None}
+        return {
+            "irregularity": RimIrregularity.sample(rng, n.rim_radius_sigma, n.rim_height_sigma),
+            "holder_offsets": rng.normal(size=(2, 3)) * n.holder_sigma,
+            "calibration_offsets": (rng.normal(size=3) * n.calibration_sigma, rng.normal(size=3) * n.calibration_sigma),
+        }
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        rng = self.np_random
+        self.scene = self._sample_scene(rng)
+        errors = self._sample_errors(rng)
+        self.sim = AVSISim(self.scene, **errors)
+        self._settle(SETTLE_S)
+        cam_pos, _ = camera_pose(self.scene)
+        self.perception = OraclePerception(self.noise, cam_pos)
+        self.estimate: RimEstimate = self.perception.estimate(self.sim.rim_points(), self.sim.holder_points(), rng)
+        self.t_start = self.sim.time
+        self.stage = "insertion" if self.task == "insertion" else "dilation"
+        self.done = False
+        self.outcome: dict[str, Any] = {}
+        self.rim_held_at_release: bool | None = None
+        self.sim_unstable = False
+        self._jaw_goal = {name: self.sim.arms[name].jaw_set for name in ARMS}
+        if self.task == "insertion" and self.dilate:
+            self._run_scripted_dilation()
+        self._last_obs = self._get_obs()
+        return self._last_obs, self._get_info()
+
+    def _settle(self, seconds: float) -> None:
+        for _ in range(int(round(seconds / self.control_dt))):
+            self.sim.step(self.frame_skip)
+
+    def _run_scripted_dilation(self) -> None:
+        """Insertion-v0 starts from the paper's dilation, run by the same primitives."""
+        diameter = 2.0 * self.estimate.circle.radius
+        seq = PhaseSequencer(dilation_phases(self.estimate.grasp, diameter, self.scene.psm1))
+        while not seq.done:
+            actions = seq.step(*self._arm_readings(), self.control_dt)
+            self._apply_arm_action("psm1", actions["psm1"])
+            self._apply_arm_action("psm2", self._hold_action("psm2"))
+            self.sim.step(self.frame_skip)
+
+    # ------------------------------------------------------------------- step
+    def _validate_action(self, action) -> np.ndarray:
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"action must have shape {self.action_space.shape}, got {a.shape}")
+        if not np.isfinite(a).all():
+            bad = np.flatnonzero(~np.isfinite(a)).tolist()
+            raise ValueError(f"action contains NaN or infinite values at indices {bad}")
+        return np.clip(a, -1.0, 1.0)  # out-of-range values are clipped, as documented
+
+    def _apply_arm_action(self, name: str, a: np.ndarray) -> None:
+        spec = self.sim.arms[name].spec
+        self._jaw_goal[name] = action_to_jaw(a[6], spec)
+        self.sim.command_arm(
+            name,
+            a[0:3] * spec.max_speed * self.control_dt,
+            a[3:6] * spec.max_angular_speed * self.control_dt,
+            self._jaw_goal[name],
+            self.control_dt,
+        )
+
+    def _hold_action(self, name: str) -> np.ndarray:
+        a = np.zeros(ARM_ACTION_DIM)
+        a[6] = jaw_to_action(self._jaw_goal[name], self.sim.arms[name].spec)
+        return a
+
+    def _arm_readings(self):
+        poses = {n: self.sim.tip_pose(n) for n in ARMS}
+        jaws = {n: self.sim.jaw_angle(n) for n in ARMS}
+        specs = {n: self.sim.arms[n].spec for n in ARMS}
+        return poses, jaws, specs
+
+    def step(self, action):
+        if self.sim is None:
+            raise RuntimeError("call reset() before step()")
+        if self.done:
+            raise RuntimeError("the episode has ended; call reset()")
+        a = self._validate_action(action)
+        for i, name in enumerate(self.active_arms):
+            self._apply_arm_action(name, a[i * ARM_ACTION_DIM : (i + 1) * ARM_ACTION_DIM])
+        for name in ARMS:
+            if name not in self.active_arms:
+                self._apply_arm_action(name, self._hold_action(name))
+        terminated = truncated = False
+        try:
+            self.sim.step(self.frame_skip)
+            self._update_stage()
+            terminated = self._check_terminated()
+        except SimUnstable as err:
+            self.sim_unstable = True
+            self.outcome = {"is_success": False, "failure_mode": self._failure_mode(False), "reason": str(err)}
+            self.done = True
+            return self._last_obs, 0.0, False, True, self._get_info()
+        elapsed = self.sim.time - self.t_start
+        if not terminated and elapsed >= self.time_limit_s - 1e-9:
+            truncated = True
+            self.outcome = {"is_success": False, "failure_mode": self._failure_mode(False), "reason": "time limit"}
+        self.done = terminated or truncated
+        self._last_obs = self._get_obs()
+        reward = 1.0 if terminated and self.outcome.get("is_success") else 0.0
+        return self._last_obs, reward, terminated, truncated, self._get_info()
+
+    # ------------------------------------------------------- stages & outcome
+    def _update_stage(self) -> None:
+        sim = self.sim
+        if self.stage == "dilation" and self.task == "full":
+            moved = np.linalg.norm(sim.arms["psm2"].p_set - (np.asarray(sim.arms["psm2"].spec.start_position)
+                                                             - sim.arms["psm2"].calibration_offset))
+            if moved > 5.0 * MM:
+                self.stage = "insertion"
+        if self.stage != "release" and self.task != "dilation" and not sim.shunt_held:
+            self.stage = "release"
+            self.rim_held_at_release = sim.psm1_holding
+
+    def _dilation_target(self) -> float:
+        return (2.0 / 3.0) * 2.0 * self.scene.vessel.mid_radius
+
+    def _dilation_achieved(self) -> bool:
+        ev = self.sim.events
+        return ev.max_pull >= DILATION_SUCCESS_FRACTION * self._dilation_target()
+
+    def _failure_mode(self, enclosed: bool) -> str | None:
+        ev = self.sim.events
+        attempted = ev.psm1_closed_count > 0
+        if self.task == "dilation":
+            return None if self._dilation_achieved() and self.sim.psm1_holding else "D"
+        if attempted and not (self._dilation_achieved() and self.rim_held_at_release is not False):
+            return "D"
+        return None if enclosed else "S"
+
+    def _check_terminated(self) -> bool:
+        sim = self.sim
+        if self.task == "dilation":
+            if sim.psm1_holding and sim.grasped_pull() >= 0.9 * self._dilation_target():
+                self.outcome = {"is_success": True, "failure_mode": None, "reason": "dilated"}
+                return True
+            return False
+        jaws_open = not sim.shunt_held and not sim.psm1_holding and sim.jaw_angle("psm1") > 0.17
+        if self.stage == "release" and jaws_open:
+            self._retract_and_settle()
+            self._evaluate()
+            return True
+        return False
+
+    def _retract_and_settle(self) -> None:
+        """Both grippers released: lift clear of the vessel, go home, let the scene settle."""
+        sim = self.sim
+        lift = {n: sim.tip_pose(n)[:3, 3] + np.array([0.0, 0.0, RETRACT_LIFT]) for n in ARMS}
+        home = {n: np.asarray(sim.arms[n].spec.start_position) - sim.arms[n].calibration_offset for n in ARMS}
+        phases = [
+            Phase("lift", **{n: Waypoint(lift[n], tolerance=1.0 * MM) for n in ARMS}, timeout=2.0),
+            Phase("home", **{n: Waypoint(home[n], tolerance=1.0 * MM) for n in ARMS}, timeout=4.0),
+        ]
+        seq = PhaseSequencer(phases)
+        while not seq.done:
+            actions = seq.step(*self._arm_readings(), self.control_dt)
+            for name in ARMS:
+                self._apply_arm_action(name, actions[name])
+            sim.step(self.frame_skip)
+        self._settle(FINAL_SETTLE_S)
+
+    def _evaluate(self) -> None:
+        sim, shunt = self.sim, self.scene.shunt
+        mesh = sim.mesh
+        result = shunt_enclosure(
+            sim.vertex_positions(),
+            mesh.n_rings,
+            self.scene.vessel.n_around,
+            sim.shunt_pose(),
+            0.5 * shunt.outer_diameter,
+            shunt.length - shunt.grip_offset,
+        )
+        mode = self._failure_mode(result.enclosed)
+        self.outcome = {
+            "is_success": mode is None,
+            "failure_mode": mode,
+            "reason": "evaluated",
+            "enclosed_fraction": result.fraction_inside,
+            "max_height_above_rim": result.max_height_above_rim,
+        }
+
+    # ---------------------------------------------------------- observation
+    def _get_obs(self) -> np.ndarray:
+        sim, est = self.sim, self.estimate
+        obs = np.zeros(OBS_DIM)
+
+        def put(name: str, value) -> None:
+            a, b = OBS_LAYOUT[name]
+            obs[a:b] = value
+
+        put("rim_centre", est.circle.centre)
+        put("rim_normal", est.circle.normal)
+        put("rim_radius", est.circle.radius)
+        put("grasp_point", est.grasp.grasp_point)
+        put("fixed_point_1", est.fixed_points[0])
+        put("fixed_point_2", est.fixed_points[1])
+        put("rim_found", float(est.found))
+        for name in ARMS:
+            T = sim.tip_pose(name)
+            put(f"{name}_position", T[:3, 3])
+            put(f"{name}_quat", matrix_to_quat(T[:3, :3]))
+            put(f"{name}_jaw", sim.jaw_angle(name))
+        stage = np.zeros(len(STAGES))
+        stage[STAGES.index(self.stage)] = 1.0
+        put("stage", stage)
+        put("shunt_od", self.scene.shunt.outer_diameter)
+        put("time_fraction", min(1.0, (sim.time - self.t_start) / self.time_limit_s))
+        return obs
+
+    def _get_info(self) -> dict[str, Any]:
+        sim = self.sim
+        return {
+            "is_success": bool(self.outcome.get("is_success", False)),
+            "failure_mode": self.outcome.get("failure_mode"),
+            "trial_time_s": float(sim.time - self.t_start),
+            "stage": self.stage,
+            "peak_strain": float(sim.peak_strain),
+            "sim_unstable": self.sim_unstable,
+            "rim_grasped": sim.psm1_holding,
+            "shunt_held": sim.shunt_held,
+            "dilation_pull_m": float(sim.events.max_pull),
+            "contacts": sim.contact_count(),
+            "events": list(sim.events.history),
+            "outcome": dict(self.outcome),
+        }
+
+    def scene_config(self) -> dict[str, Any]:
+        """The scene spec and noise of the current episode, for results files."""
+        return {"scene": asdict(self.scene), "noise": asdict(self.noise)}
+
+    # ------------------------------------------------------------------ render
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode to gym.make")
+            return None
+        r = self._get_renderer()
+        r.update_scene(self.sim.data, camera="paper_cam")
+        if self.render_mode == "rgb_array":
+            return r.render()
+        r.enable_depth_rendering()
+        depth = r.render()
+        r.disable_depth_rendering()
+        if self.render_mode == "depth_array":
+            return depth
+        r.update_scene(self.sim.data, camera="paper_cam")
+        return r.render(), depth
+
+    def _get_renderer(self) -> mujoco.Renderer:
+        # Each episode compiles its own model (the rim's rest shape is random),
+        # so the renderer follows the model it was made for.
+        if self._renderer is None or self._renderer_model is not self.sim.model:
+            if self._renderer is not None:
+                self._renderer.close()
+            cam = self.scene.camera
+            self._renderer = mujoco.Renderer(self.sim.model, cam.height, cam.width)
+            self._renderer_model = self.sim.model
+        return self._renderer
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+            self._renderer_model = None
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        state["_renderer_model"] = None
+        return state
+
+
+__all__ = ["AVSIEnv", "ARMS", "VesselSpec", "ShuntSpec"]

@@ -1,0 +1,36 @@
+from avsi_gym.envs import _docs
+from avsi_gym.envs.base import AVSIEnv
+
+
+class DilationEnv(AVSIEnv):
+    __doc__ = f"""
+    ## Description
+    The first stage of the paper's automated vascular shunt insertion: drive
+    PSM1 from its start pose to grasp the rim of the latex vessel phantom (held
+    open at two points 120 deg apart) and stretch it open.
+
+    ## Action space
+    `Box(-1, 1, (7,), float32)`: PSM1 only. PSM2 holds the shunt still.
+    {_docs.ARM_ACTION_TABLE}
+    ## Observation space
+    `Box(-inf, inf, (38,), float64)`:
+    {_docs.OBSERVATION_TABLE}
+    ## Rewards
+    1 when the episode ends in success, else 0 (sparse).
+
+    ## Episode end
+    Terminates with success once PSM1 holds the rim and has pulled the grasped
+    point outward by at least 90% of the paper's 2/3 of the rim diameter.
+    Truncates after `time_limit_s` = 10 s (failure D) or if the physics diverges.
+
+    ## Info
+    {_docs.INFO_TABLE}
+    ## Arguments
+    {_docs.CONSTRUCTOR_TABLE}
+    ## Version history
+    * v0: initial release.
+    """
+
+    task = "dilation"
+    active_arms = ("psm1",)
+    default_time_limit_s = 10.0

@@ -1,0 +1,86 @@
+"""The flat observation vector shared by every AVSI env, and named views of it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+STAGES = ("dilation", "insertion", "release")
+
+# name -> (start, stop); documented in the envs' docstrings.
+OBS_LAYOUT: dict[str, tuple[int, int]] = {}
+_offset = 0
+for _name, _size in (
+    ("rim_centre", 3),
+    ("rim_normal", 3),
+    ("rim_radius", 1),
+    ("grasp_point", 3),
+    ("fixed_point_1", 3),
+    ("fixed_point_2", 3),
+    ("rim_found", 1),
+    ("psm1_position", 3),
+    ("psm1_quat", 4),
+    ("psm1_jaw", 1),
+    ("psm2_position", 3),
+    ("psm2_quat", 4),
+    ("psm2_jaw", 1),
+    ("stage", len(STAGES)),
+    ("shunt_od", 1),
+    ("time_fraction", 1),
+):
+    OBS_LAYOUT[_name] = (_offset, _offset + _size)
+    _offset += _size
+OBS_DIM = _offset
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    """(w, x, y, z) with w >= 0, so one orientation has one observation."""
+    import mujoco
+
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).ravel())
+    return q if q[0] >= 0 else -q
+
+
+@dataclass(frozen=True)
+class ObsView:
+    """Named, read-only access to one observation vector."""
+
+    obs: np.ndarray
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        try:
+            a, b = OBS_LAYOUT[name]
+        except KeyError:
+            raise AttributeError(name) from None
+        return self.obs[a:b]
+
+    def pose(self, arm: str) -> np.ndarray:
+        """``T_world_tip`` of ``arm`` as measured."""
+        T = np.eye(4)
+        T[:3, :3] = quat_to_matrix(getattr(self, f"{arm}_quat"))
+        T[:3, 3] = getattr(self, f"{arm}_position")
+        return T
+
+    def jaw(self, arm: str) -> float:
+        return float(getattr(self, f"{arm}_jaw")[0])
+
+    @property
+    def stage_name(self) -> str:
+        return STAGES[int(np.argmax(self.stage))]
+
+    @property
+    def fixed_points(self) -> np.ndarray:
+        return np.stack([self.fixed_point_1, self.fixed_point_2])

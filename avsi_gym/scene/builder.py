@@ -1,0 +1,300 @@
+"""Assemble the AVSI scene's MJCF from a :class:`SceneSpec`.
+
+Contact filtering is part of the design, because flex-vs-rigid contacts are
+where the time goes:
+
+=========  ========  ===========  ==========================================
+bit         contype   conaffinity  who
+=========  ========  ===========  ==========================================
+rigid (1)   1         1            floor, mount cup, PSM1's jaw fingers
+shunt       2         1            the shunt: touches rigid things and the flex
+flex        2         2            the vessel: touches only the shunt
+=========  ========  ===========  ==========================================
+
+A pair collides when ``contype_a & conaffinity_b`` or ``contype_b & conaffinity_a``.
+The vessel therefore never collides with itself, the holders, the mount or the
+arms: the arms act on it only through the grasp constraint.
+"""
+
+from __future__ import annotations
+
+import math
+import numpy as np
+
+from avsi_gym.scene.spec import ArmSpec, SceneSpec
+from avsi_gym.scene.vessel import VesselMesh, build_vessel_mesh, RimIrregularity
+
+JAW_CENTRE_TO_TIPS = 3.0e-3
+"""The tip frame sits at the jaw's grasp centre, this far above the finger tips."""
+FINGER_LENGTH = 8.0e-3
+GRASP_RINGS = 2
+"""A grasp can clamp the rim ring and the ring below it."""
+
+
+def rotation_about_x(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def vessel_frame(spec: SceneSpec) -> tuple[np.ndarray, np.ndarray]:
+    """(R_world_vessel, p_world_vessel)."""
+    return rotation_about_x(spec.vessel_angle), np.asarray(spec.vessel.rim_centre, dtype=float)
+
+
+def _fmt(values) -> str:
+    return " ".join(f"{v:.9g}" for v in np.ravel(values))
+
+
+def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    import mujoco
+
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).ravel())
+    return q
+
+
+def camera_pose(spec: SceneSpec) -> tuple[np.ndarray, np.ndarray]:
+    """(p_world_cam, R_world_cam) of the paper's camera; MuJoCo cameras look along -z."""
+    cam = spec.camera
+    target = np.asarray(spec.vessel.rim_centre)
+    back = np.array([0.0, -math.cos(cam.elevation), math.sin(cam.elevation)])
+    x_axis = np.array([1.0, 0.0, 0.0])
+    y_axis = np.cross(back, x_axis)
+    return target + cam.distance * back, np.stack([x_axis, y_axis, back], axis=1)
+
+
+def _arm_xml(arm: ArmSpec, with_fingers_colliding: bool) -> str:
+    name = arm.name
+    rgba = "0.75 0.75 0.78 1"
+    contact = 'contype="1" conaffinity="1"' if with_fingers_colliding else 'contype="0" conaffinity="0"'
+    fingers = []
+    for side, sign in (("a", 1.0), ("b", -1.0)):
+        pivot_z = FINGER_LENGTH - JAW_CENTRE_TO_TIPS
+        fingers.append(
+            f"""
+        <body name="{name}_finger_{side}" pos="0 0 {pivot_z:.6g}" gravcomp="1">
+          <joint name="{name}_jaw_{side}" type="hinge" axis="0 {sign:g} 0" armature="1e-5" damping="1e-4"/>
+          <inertial pos="0 0 {-FINGER_LENGTH / 2:.6g}" mass="0.002" diaginertia="2e-8 2e-8 2e-9"/>
+          <geom type="box" size="0.0004 0.001 {FINGER_LENGTH / 2:.6g}" pos="{sign * 0.0006:.6g} 0 {-FINGER_LENGTH / 2:.6g}"
+                rgba="{rgba}" {contact} friction="0.8" group="1"/>
+        </body>"""
+        )
+    return f"""
+    <body name="{name}_base" pos="{_fmt(arm.start_position)}">
+      <body name="{name}_tool" gravcomp="1">
+        <joint name="{name}_x" type="slide" axis="1 0 0" armature="0.05" damping="2"/>
+        <joint name="{name}_y" type="slide" axis="0 1 0" armature="0.05" damping="2"/>
+        <joint name="{name}_z" type="slide" axis="0 0 1" armature="0.05" damping="2"/>
+        <joint name="{name}_yaw" type="hinge" axis="0 0 1" armature="2e-4" damping="0.01"/>
+        <joint name="{name}_pitch" type="hinge" axis="0 1 0" armature="2e-4" damping="0.01"/>
+        <joint name="{name}_roll" type="hinge" axis="1 0 0" armature="2e-4" damping="0.01"/>
+        <inertial pos="0 0 0.02" mass="0.05" diaginertia="1e-5 1e-5 1e-6"/>
+        <site name="{name}_tip" size="0.0008" rgba="1 0 0 1" group="4"/>
+        <geom type="capsule" fromto="0 0 0.009 0 0 0.09" size="0.0028" rgba="0.25 0.25 0.28 1"
+              contype="0" conaffinity="0" group="1"/>
+        <geom type="box" size="0.0015 0.0015 0.002" pos="0 0 0.007" rgba="{rgba}" contype="0" conaffinity="0" group="1"/>
+        {"".join(fingers)}
+      </body>
+    </body>"""
+
+
+def _arm_actuators(arm: ArmSpec) -> str:
+    n = arm.name
+    kp_t, kp_r = arm.translation_kp, arm.rotation_kp
+    lines = [
+        f'<position name="{n}_{axis}" joint="{n}_{axis}" kp="{kp_t:g}" dampratio="1" forcerange="-20 20"/>'
+        for axis in ("x", "y", "z")
+    ]
+    lines += [
+        f'<position name="{n}_{axis}" joint="{n}_{axis}" kp="{kp_r:g}" dampratio="1" forcerange="-1 1"/>'
+        for axis in ("yaw", "pitch", "roll")
+    ]
+    # Each finger turns by half the jaw angle.
+    lines += [
+        f'<position name="{n}_jaw_{s}" joint="{n}_jaw_{s}" kp="0.05" dampratio="1"/>' for s in ("a", "b")
+    ]
+    return "\n    ".join(lines)
+
+
+def _shunt_xml(spec: SceneSpec) -> str:
+    sh = spec.shunt
+    ro = 0.5 * sh.outer_diameter
+    centre_z = sh.grip_offset - 0.5 * sh.length
+    # Principal inertia of a thick-walled tube.
+    ri = ro - sh.wall_thickness
+    m = sh.mass
+    i_axial = 0.5 * m * (ro**2 + ri**2)
+    i_trans = m * (3 * (ro**2 + ri**2) + sh.length**2) / 12.0
+    p = spec.psm2.start_position
+    return f"""
+    <body name="shunt" pos="{_fmt(p)}">
+      <freejoint name="shunt_free"/>
+      <inertial pos="0 0 {centre_z:.9g}" mass="{m:.9g}" diaginertia="{i_trans:.6g} {i_trans:.6g} {i_axial:.6g}"/>
+      <geom name="shunt_wall" type="cylinder" size="{ro:.9g} {0.5 * sh.length:.9g}" pos="0 0 {centre_z:.9g}"
+            contype="2" conaffinity="1" condim="3" friction="{sh.friction:g} 0.005 0.0001"
+            solref="0.004 1" rgba="0.85 0.92 0.95 0.55" group="0"/>
+      <site name="shunt_leading_end" pos="0 0 {sh.grip_offset - sh.length:.9g}" size="0.0005" group="4"/>
+      <site name="shunt_trailing_end" pos="0 0 {sh.grip_offset:.9g}" size="0.0005" group="4"/>
+    </body>"""
+
+
+def _vessel_bodies_xml(spec: SceneSpec, mesh: VesselMesh) -> tuple[str, str, list[str]]:
+    """Vertex bodies, the mount with its cup and holders, and each vertex's body name."""
+    v = spec.vessel
+    R, p = vessel_frame(spec)
+    world_vertices = mesh.vertices @ R.T + p
+
+    body_of = [f"vv{i}" for i in range(len(mesh.vertices))]
+    local = np.array(mesh.vertices)  # pinned vertices are given in their holder's frame
+    for i in mesh.mount_vertices():
+        body_of[i] = "vessel_mount"
+    holder_xml = []
+    holder_pos = []
+    for h, group in enumerate(mesh.holder_vertex_groups()):
+        rim_vertex = mesh.vertices[group[0]]
+        holder_pos.append(rim_vertex)
+        for i in group:
+            body_of[i] = f"holder{h}"
+            local[i] = mesh.vertices[i] - rim_vertex
+        radial = rim_vertex[:2] / np.linalg.norm(rim_vertex[:2])
+        yaw = math.atan2(radial[1], radial[0])
+        holder_xml.append(
+            f"""
+      <body name="holder{h}" pos="{_fmt(rim_vertex)}" euler="0 0 0">
+        <geom type="box" size="0.0035 0.0012 0.0035" pos="{_fmt(np.r_[radial * 0.0016, -0.0015])}"
+              euler="0 0 {yaw:.6g}" rgba="0.35 0.35 0.38 1" contype="0" conaffinity="0" group="1"/>
+        <geom type="box" size="0.0035 0.0012 0.0035" pos="{_fmt(np.r_[-radial * 0.0016, -0.0015])}"
+              euler="0 0 {yaw:.6g}" rgba="0.35 0.35 0.38 1" contype="0" conaffinity="0" group="1"/>
+        <geom type="capsule" fromto="{_fmt(np.r_[radial * 0.002, 0.002])} {_fmt(np.r_[radial * 0.06, 0.05])}"
+              size="0.0025" rgba="0.3 0.3 0.33 1" contype="0" conaffinity="0" group="1"/>
+      </body>"""
+        )
+    for i in mesh.mount_vertices():
+        local[i] = mesh.vertices[i]
+
+    # Free vertices: bodies with three world-aligned slides, the fast path of
+    # MuJoCo's Newton solver for flex elasticity. Gravity compensation keeps the
+    # statics those of the real (much lighter) wall despite the mass scaling.
+    area = 2 * math.pi * v.mid_radius * v.free_length
+    n_free = sum(1 for b in body_of if b.startswith("vv"))
+    vertex_mass = v.density * area * v.wall_thickness * v.mass_scale / n_free
+    inertia = vertex_mass * 1e-8
+    free_xml = []
+    for i, name in enumerate(body_of):
+        if not name.startswith("vv"):
+            continue
+        local[i] = 0.0
+        free_xml.append(
+            f'<body name="{name}" pos="{_fmt(world_vertices[i])}" gravcomp="1">'
+            f'<inertial pos="0 0 0" mass="{vertex_mass:.6g}" diaginertia="{inertia:.3g} {inertia:.3g} {inertia:.3g}"/>'
+            f'<joint type="slide" axis="1 0 0"/><joint type="slide" axis="0 1 0"/>'
+            f'<joint type="slide" axis="0 0 1"/></body>'
+        )
+
+    cup = _mount_cup_xml(spec)
+    quat = _quat_from_matrix(R)
+    mount = f"""
+    <body name="vessel_mount" pos="{_fmt(p)}" quat="{_fmt(quat)}">
+      {cup}
+      {"".join(holder_xml)}
+    </body>"""
+    flex = f"""
+  <deformable>
+    <flex name="vessel" dim="2" radius="{0.5 * v.wall_thickness:.6g}" material="latex"
+          body="{" ".join(body_of)}"
+          vertex="{_fmt(local)}"
+          element="{_fmt(mesh.triangles)}">
+      <contact contype="2" conaffinity="2" condim="3" friction="{v.friction:g} 0.005 0.0001"
+               selfcollide="none" solref="0.004 1" solimp="0.95 0.99 0.0002"/>
+      <elasticity young="{v.young:g}" poisson="{v.poisson:g}" thickness="{v.elastic_thickness:g}"
+                  damping="{v.damping:g}" elastic2d="both"/>
+    </flex>
+  </deformable>"""
+    return "\n    ".join(free_xml) + mount, flex, body_of
+
+
+def _mount_cup_xml(spec: SceneSpec) -> str:
+    """The rigid lower vessel: a polygonal cup the shunt can rest in."""
+    v = spec.vessel
+    n = 16
+    r_in = 0.5 * v.inner_diameter
+    half_t = 0.0008
+    depth = v.lumen_depth - v.free_length
+    z_mid = -v.free_length - 0.5 * depth
+    half_w = (r_in + half_t) * math.tan(math.pi / n) + 0.0002
+    boxes = []
+    for k in range(n):
+        a = 2 * math.pi * k / n
+        c = np.array([(r_in + half_t) * math.cos(a), (r_in + half_t) * math.sin(a), z_mid])
+        boxes.append(
+            f'<geom type="box" size="{half_t:g} {half_w:.6g} {0.5 * depth:.6g}" pos="{_fmt(c)}" '
+            f'euler="0 0 {a:.6g}" rgba="0.9 0.78 0.35 1" contype="1" conaffinity="1" group="2"/>'
+        )
+    boxes.append(
+        f'<geom type="cylinder" size="{r_in + 2 * half_t:.6g} 0.001" pos="0 0 {-v.lumen_depth - 0.001:.6g}" '
+        f'rgba="0.9 0.78 0.35 1" contype="1" conaffinity="1" group="2"/>'
+    )
+    boxes.append(
+        f'<geom type="cylinder" size="0.02 0.004" pos="0 0 {-v.lumen_depth - 0.006:.6g}" '
+        f'rgba="0.3 0.3 0.32 1" contype="0" conaffinity="0" group="1"/>'
+    )
+    return "\n      ".join(boxes)
+
+
+def build_mjcf(spec: SceneSpec, irregularity: RimIrregularity | None = None) -> tuple[str, VesselMesh]:
+    """The scene's MJCF text and the vessel mesh it was built from."""
+    mesh = build_vessel_mesh(spec.vessel, irregularity)
+    vessel_bodies, flex, body_of = _vessel_bodies_xml(spec, mesh)
+    cam_pos, cam_R = camera_pose(spec)
+    cam = spec.camera
+    grasp_eqs = []
+    for k in range(mesh.rim_ring, mesh.rim_ring - GRASP_RINGS, -1):
+        for j in range(spec.vessel.n_around):
+            body = body_of[mesh.index(k, j)]
+            if body.startswith("vv"):
+                grasp_eqs.append(
+                    f'<connect name="grasp_{body}" body1="psm1_tool" body2="{body}" anchor="0 0 0" '
+                    f'active="false" solref="-1e8 -2e4"/>'
+                )
+    xml = f"""<mujoco model="avsi">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{spec.timestep:g}" integrator="discrete" solver="Newton" iterations="30"
+          ls_iterations="12" cone="pyramidal"/>
+  <statistic extent="0.2" center="{_fmt(spec.vessel.rim_centre)}"/>
+  <visual>
+    <global offwidth="1920" offheight="1200"/>
+    <map znear="0.05" zfar="10"/>
+    <quality shadowsize="2048"/>
+  </visual>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.42 0.45 0.48" rgb2="0.38 0.41 0.44" width="256" height="256"/>
+    <material name="table" texture="grid" texrepeat="8 8" reflectance="0.05"/>
+    <material name="latex" rgba="0.93 0.80 0.30 1" specular="0.3" shininess="0.4"/>
+  </asset>
+  <worldbody>
+    <light name="key" pos="0 -0.3 0.6" dir="0 0.45 -1" diffuse="0.8 0.8 0.8" castshadow="true"/>
+    <light name="fill" pos="0.3 0.2 0.5" dir="-0.5 -0.3 -1" diffuse="0.35 0.35 0.35" castshadow="false"/>
+    <geom name="table" type="plane" size="0.3 0.3 0.01" material="table" contype="1" conaffinity="1"/>
+    <camera name="paper_cam" pos="{_fmt(cam_pos)}" xyaxes="{_fmt(cam_R[:, 0])} {_fmt(cam_R[:, 1])}" fovy="{cam.fovy:g}"/>
+    {vessel_bodies}
+    {_arm_xml(spec.psm1, with_fingers_colliding=True)}
+    {_arm_xml(spec.psm2, with_fingers_colliding=False)}
+    {_shunt_xml(spec)}
+  </worldbody>
+  {flex}
+  <equality>
+    <weld name="psm2_holds_shunt" body1="psm2_tool" body2="shunt" solref="0.004 1"/>
+    {chr(10).join("    " + e for e in grasp_eqs)}
+  </equality>
+  <contact>
+    <exclude body1="psm2_tool" body2="shunt"/>
+    <exclude body1="psm1_finger_a" body2="psm1_finger_b"/>
+  </contact>
+  <actuator>
+    {_arm_actuators(spec.psm1)}
+    {_arm_actuators(spec.psm2)}
+  </actuator>
+</mujoco>
+"""
+    return xml, mesh
+

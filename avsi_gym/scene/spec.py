@@ -1,0 +1,212 @@
+"""Typed, documented parameters of the AVSI scene: the one source of truth.
+
+Every physical quantity is in SI units (metres, radians, seconds, kilograms,
+pascals). A :class:`SceneSpec` fully determines the compiled MuJoCo model;
+:func:`dataclasses.asdict` of it is written beside every result so that a table
+can always be traced back to the scene that produced it.
+
+Frames
+------
+``world``
+    z up, the table top at z = 0. The camera looks from -y toward +y.
+``vessel``
+    origin at the centre of the undeformed rim, z along the vessel axis (out of
+    the lumen). It is the world frame translated to ``VesselSpec.rim_centre``
+    and rotated about world x by ``SceneSpec.vessel_angle`` (the paper's
+    vessel-angle ablation).
+``tip``
+    the tool tip of an arm: origin between the jaw tips, z along the shaft
+    (pointing away from the tissue), x the direction the jaws close along.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+MM = 1e-3
+DEG = math.pi / 180.0
+
+
+@dataclass(frozen=True)
+class VesselSpec:
+    """The latex vessel phantom: an open elastic tube (a MuJoCo 2D flex shell).
+
+    The paper's phantom is the tube-top of a latex balloon, 15 mm inner
+    diameter, 1.5 mm rim thickness, held open at two rim points 120 deg apart.
+    """
+
+    inner_diameter: float = 15.0 * MM
+    wall_thickness: float = 1.5 * MM
+    """Thickness of the rim as seen and touched: the flex collision radius is half of it."""
+    elastic_thickness: float = 0.25 * MM
+    """Thickness that carries the elastic load. A balloon tube-top is a 1.5 mm
+    rolled bead on a wall of a few tenths of a millimetre; modelling the whole
+    wall at 1.5 mm would make it several times too stiff to stretch or buckle."""
+    free_length: float = 16.0 * MM
+    """Height of the unsupported tube between the rigid mount and the rim."""
+    lumen_depth: float = 30.0 * MM
+    """Depth of the closed lumen below the rim (the rigid mount cup ends here)."""
+    n_around: int = 24
+    """Vertices per ring: 24 gives ~2.2 mm elements at the 8.25 mm mid-surface radius."""
+    n_free_rings: int = 4
+    """Rings above the pinned mount ring; the top one is the rim."""
+    young: float = 1.5e6
+    """Young's modulus of natural latex rubber at small strain: 1-2 MPa."""
+    poisson: float = 0.45
+    """Rubber is nearly incompressible (0.5); 0.45 keeps the shell well conditioned."""
+    density: float = 950.0
+    """Natural latex, kg/m^3."""
+    mass_scale: float = 20.0
+    """Vertex mass multiplier. The real wall weighs ~1.5 g; its 10 mg vertices
+    with a 2 ms step would ring at kHz. The task is quasi-static (speeds of
+    centimetres per second), so heavier vertices change the dynamics only at
+    frequencies the arms never excite. Documented in the README."""
+    damping: float = 0.01
+    """Rayleigh damping of the elasticity, seconds (latex is visco-elastic)."""
+    friction: float = 0.9
+    """Latex on PVC sliding friction."""
+    holder_azimuths: tuple[float, float] = (120.0 * DEG, 240.0 * DEG)
+    """Azimuths (vessel frame, from +x) of the two fixed holder grippers. They are
+    120 deg apart; the long arc's midpoint, where PSM1 grasps, is at azimuth 0."""
+    holder_depth: int = 2
+    """Rings from the top pinned by each holder's jaws (the rim plus the ring below)."""
+    rim_centre: tuple[float, float, float] = (0.0, 0.0, 0.060)
+    """World position of the undeformed rim centre."""
+
+    @property
+    def mid_radius(self) -> float:
+        """Radius of the shell's mid-surface, where the flex vertices lie."""
+        return 0.5 * self.inner_diameter + 0.5 * self.wall_thickness
+
+
+@dataclass(frozen=True)
+class ShuntSpec:
+    """A rigid hollow PVC tube (the paper's clear vinyl shunt analog)."""
+
+    outer_diameter: float = 14.0 * MM
+    wall_thickness: float = 1.0 * MM
+    length: float = 20.0 * MM
+    density: float = 1380.0
+    """PVC, kg/m^3."""
+    friction: float = 0.5
+    grip_offset: float = 4.0 * MM
+    """Distance from the shunt's trailing (upper) end to the jaw's grip point."""
+
+    @property
+    def mass(self) -> float:
+        ro, ri = 0.5 * self.outer_diameter, 0.5 * self.outer_diameter - self.wall_thickness
+        return self.density * math.pi * (ro**2 - ri**2) * self.length
+
+
+@dataclass(frozen=True)
+class ArmSpec:
+    """A PSM-like arm: the tool tip driven in Cartesian space by position actuators.
+
+    A real PSM moves its tip through a remote-centre-of-motion linkage; here the
+    tip rides three world-aligned slides and three hinges (yaw, pitch, roll about
+    the tip), each under a stiff position servo. What the controller sees is the
+    same: a tip pose that follows a rate-limited setpoint inside a workspace.
+    """
+
+    name: str
+    start_position: tuple[float, float, float]
+    """World position of the tool tip at the start (and after retraction)."""
+    start_yaw: float = 0.0
+    """Rotation of the tip frame about world z at the start (applied at reset)."""
+    workspace_half_extent: tuple[float, float, float] = (0.06, 0.06, 0.05)
+    """Half-sizes of the tip's workspace box, centred on the rim centre."""
+    max_speed: float = 0.02
+    """Cartesian speed limit of the tip, m/s (the dVRK's default trajectory limit
+    for careful tissue work is a few cm/s)."""
+    max_angular_speed: float = 1.0
+    """Angular speed limit of the tip, rad/s."""
+    jaw_open: float = 60.0 * DEG
+    """dvrk_python opens the jaw to 60 deg."""
+    jaw_closed: float = -20.0 * DEG
+    """dvrk_python closes the jaw to -20 deg (squeezing)."""
+    jaw_speed: float = 4.0
+    """Jaw angular speed, rad/s."""
+    max_tracking_error: float = 5.0 * MM
+    """The setpoint is held within this distance of the measured tip, as the dVRK
+    faults rather than winding up an unbounded tracking error."""
+    translation_kp: float = 3000.0
+    """Position servo stiffness of the slides, N/m."""
+    rotation_kp: float = 2.0
+    """Position servo stiffness of the hinges, N*m/rad."""
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """The RGBD camera (a Zivid One+ S in the paper, 1920x1200)."""
+
+    distance: float = 0.5
+    """Distance from the rim centre, metres."""
+    elevation: float = 50.0 * DEG
+    """Incline of the optical axis below the horizontal."""
+    fovy: float = 22.0
+    """Vertical field of view, degrees (MuJoCo's convention)."""
+    width: int = 320
+    height: int = 200
+    """The default 320x200 keeps the paper's 16:10 aspect at 1/6 of its size."""
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    """The error sources the paper blames for its failures, with their magnitudes.
+
+    All are drawn once per episode from the env's seeded generator.
+    """
+
+    depth_sigma: float = 0.4 * MM
+    """Depth noise at 0.5 m along each camera ray: structured-light RGBD cameras
+    are specified at 0.1-0.3 mm point precision, and thin bright rims add
+    edge errors, so 0.4 mm is a typical worst of the two."""
+    depth_sigma_range_coeff: float = 1.0
+    """Depth noise grows with the square of range: sigma(z) = depth_sigma * (z/0.5)^2 * coeff."""
+    calibration_sigma: float = 1.0 * MM
+    """Per-axis constant offset between where a cable-driven PSM thinks its tip is
+    and where it is, after a typical calibration (Seita et al., ICRA 2018,
+    report several mm before and about 1 mm after calibration)."""
+    rim_radius_sigma: float = 0.04
+    """Relative amplitude of low-order (2-4 lobes) irregularity of the rim radius."""
+    rim_height_sigma: float = 0.4 * MM
+    """Amplitude of the rim's waviness along the vessel axis."""
+    holder_sigma: float = 0.5 * MM
+    """Placement jitter of each fixed holder, per axis of the vessel frame. The
+    holders are placed by hand (or by two other arms), so they pre-strain the
+    rim a little differently every trial."""
+    enabled: bool = True
+
+    def disabled(self) -> "NoiseSpec":
+        return replace(self, enabled=False)
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """Everything that defines one compiled AVSI scene."""
+
+    vessel: VesselSpec = field(default_factory=VesselSpec)
+    shunt: ShuntSpec = field(default_factory=ShuntSpec)
+    psm1: ArmSpec = field(
+        default_factory=lambda: ArmSpec(name="psm1", start_position=(0.035, -0.010, 0.085))
+    )
+    psm2: ArmSpec = field(
+        default_factory=lambda: ArmSpec(name="psm2", start_position=(-0.040, -0.005, 0.100))
+    )
+    camera: CameraSpec = field(default_factory=CameraSpec)
+    vessel_angle: float = 0.0
+    """Tilt of the vessel about world x, radians (the paper: 0, 15, 30 deg)."""
+    timestep: float = 0.002
+    """Physics step, seconds."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.vessel_angle <= 45.0 * DEG + 1e-9:
+            raise ValueError(
+                f"vessel_angle must be within 0-45 deg, got {self.vessel_angle / DEG:.1f} deg"
+            )
+        od = self.shunt.outer_diameter
+        if not 4.0 * MM - 1e-9 <= od <= 15.0 * MM + 1e-9:
+            raise ValueError(f"shunt outer diameter must be within 4-15 mm, got {od / MM:.2f} mm")
+        if self.shunt.wall_thickness >= 0.5 * od:
+            raise ValueError("shunt wall_thickness must be less than its outer radius")

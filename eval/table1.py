@@ -1,0 +1,443 @@
+"""Reproduce the paper's Table I in simulation: ``avsi-eval table1``.
+
+Runs ``--trials`` episodes per cell through ``eval.trial.run_trial`` (in a process pool),
+summarises each cell next to the paper's numbers and writes ``table1.{json,csv,md,png}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import datetime as _dt
+import json
+import math
+import os
+import platform
+import signal
+import sys
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from contextlib import closing
+from importlib import metadata
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from eval.paper import EXPERIMENT_LABELS, PAPER_TABLE1
+from eval.trial import TABLE1_CELLS, Cell, TrialResult, trial_seed
+
+Z95 = 1.959963984540054  # two-sided 95% normal quantile
+FAILURE_MODES = ("D", "S")
+TrialFn = Callable[[Cell, int, str, str], TrialResult]
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+def wilson_interval(successes: int, attempts: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion.
+
+    Wilson rather than the normal (Wald) interval because cells sit at 0% and 100%,
+    where Wald collapses to zero width; with n=20 that would claim false certainty.
+    """
+    if attempts <= 0:
+        return (0.0, 1.0)  # no data: the proportion could be anything
+    p = successes / attempts
+    z2 = z * z
+    denom = 1.0 + z2 / attempts
+    centre = (p + z2 / (2 * attempts)) / denom
+    half = z * math.sqrt(p * (1 - p) / attempts + z2 / (4 * attempts * attempts)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _mean(values: Sequence[float]) -> float | None:
+    """Mean, or None for no (finite) values; None keeps the JSON free of NaN."""
+    finite = [v for v in values if math.isfinite(v)]
+    return sum(finite) / len(finite) if finite else None
+
+
+def _max(values: Sequence[float]) -> float | None:
+    finite = [v for v in values if math.isfinite(v)]
+    return max(finite) if finite else None
+
+
+def summarize(cell: Cell, results: list[TrialResult]) -> dict[str, Any]:
+    """One Table I row: the simulated cell's statistics beside the paper's numbers."""
+    attempts = len(results)
+    successes = sum(1 for r in results if r.is_success)
+    failures = {m: sum(1 for r in results if not r.is_success and r.failure_mode == m) for m in FAILURE_MODES}
+    lo, hi = wilson_interval(successes, attempts)
+    strains = [r.peak_strain for r in results]
+    return {
+        "experiment": cell.experiment,
+        "vessel_angle_deg": cell.vessel_angle_deg,
+        "shunt_od_mm": cell.shunt_od_mm,
+        "attempts": attempts,
+        "successes": successes,
+        "success_rate": successes / attempts if attempts else None,
+        "success_ci95": [lo, hi],
+        # Over all trials, as the paper averages (it reports a time for 0/20 cells).
+        "avg_trial_time_s": _mean([r.trial_time_s for r in results]),
+        "failures": failures,
+        "sim_unstable": sum(1 for r in results if r.sim_unstable),
+        "mean_peak_strain": _mean(strains),
+        "max_peak_strain": _max(strains),
+        "seeds": [r.seed for r in results],
+        "paper": copy.deepcopy(PAPER_TABLE1.get(cell.key)),
+    }
+
+
+def row_key(row: dict[str, Any]) -> str:
+    """The ``Cell.key`` of a summary row."""
+    return Cell(row["experiment"], row["vessel_angle_deg"], row["shunt_od_mm"]).key
+
+
+# --------------------------------------------------------------------------- outputs
+
+CSV_COLUMNS = (
+    "cell", "experiment", "vessel_angle_deg", "shunt_od_mm", "attempts", "successes",
+    "success_rate", "success_ci95_lo", "success_ci95_hi", "avg_trial_time_s",
+    "failures_D", "failures_S", "sim_unstable", "mean_peak_strain", "max_peak_strain", "seeds",
+    "paper_successes", "paper_attempts", "paper_success_rate", "paper_avg_trial_time_s",
+    "paper_failures_D", "paper_failures_S",
+)  # fmt: skip
+
+
+def _flat_row(row: dict[str, Any]) -> dict[str, Any]:
+    """A row flattened to CSV_COLUMNS; missing paper values stay empty."""
+    paper = row.get("paper") or {}
+    paper_fail = paper.get("failures", {})
+    return {
+        "cell": row_key(row),
+        **{k: row[k] for k in ("experiment", "vessel_angle_deg", "shunt_od_mm", "attempts", "successes",
+                               "success_rate", "avg_trial_time_s", "sim_unstable",
+                               "mean_peak_strain", "max_peak_strain")},
+        "success_ci95_lo": row["success_ci95"][0],
+        "success_ci95_hi": row["success_ci95"][1],
+        "failures_D": row["failures"]["D"],
+        "failures_S": row["failures"]["S"],
+        "seeds": " ".join(str(s) for s in row["seeds"]),
+        "paper_successes": paper.get("successes"),
+        "paper_attempts": paper.get("attempts"),
+        "paper_success_rate": paper.get("success_rate"),
+        "paper_avg_trial_time_s": paper.get("avg_trial_time_s"),
+        "paper_failures_D": paper_fail.get("D"),
+        "paper_failures_S": paper_fail.get("S"),
+    }  # fmt: skip
+
+
+def write_csv(rows: list[dict[str, Any]], path: Path) -> None:
+    """One line per cell with flat columns (sim and paper side by side)."""
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow(_flat_row(row))
+
+
+def _pct(rate: float | None) -> str:
+    return "–" if rate is None else f"{100 * rate:.0f}%"
+
+
+def _secs(t: float | None) -> str:
+    return "–" if t is None else f"{t:.1f}"
+
+
+def markdown_table(rows: list[dict[str, Any]]) -> str:
+    """The rows as a Markdown table laid out like the paper's Table I."""
+    header = ("| experiment | angle (deg) | shunt OD (mm) | sim successes | sim % (95% CI) | paper % "
+              "| sim avg time (s) | paper avg time (s) | sim D/S | paper D/S |")  # fmt: skip
+    lines = [header, "|" + "---|" * 10]
+    for row in rows:
+        paper = row.get("paper") or {}
+        lo, hi = row["success_ci95"]
+        sim_pct = f"{_pct(row['success_rate'])} ({100 * lo:.0f}–{100 * hi:.0f})"
+        pf = paper.get("failures")
+        cells = [
+            EXPERIMENT_LABELS.get(row["experiment"], row["experiment"]),
+            f"{row['vessel_angle_deg']:g}",
+            f"{row['shunt_od_mm']:g}",
+            f"{row['successes']}/{row['attempts']}",
+            sim_pct,
+            _pct(paper.get("success_rate")),
+            _secs(row["avg_trial_time_s"]),
+            _secs(paper.get("avg_trial_time_s")),
+            f"{row['failures']['D']}/{row['failures']['S']}",
+            f"{pf['D']}/{pf['S']}" if pf else "–",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+_SHORT_LABELS = {"no_dilation": "no dil.", "dilation_only": "dil. only", "dilation_screw": "dil.+screw"}
+
+
+def write_png(rows: list[dict[str, Any]], path: Path) -> None:
+    """Grouped bars: simulated (with 95% Wilson CI) vs paper success rate per cell."""
+    import matplotlib  # lazy: keeps worker processes and --help fast
+
+    matplotlib.use("Agg")  # no screen on CI or the training machines
+    import matplotlib.pyplot as plt
+
+    n = len(rows)
+    xs = list(range(n))
+    width = 0.38
+    sim = [100 * (r["success_rate"] or 0.0) for r in rows]
+    err_lo = [s - 100 * r["success_ci95"][0] for s, r in zip(sim, rows)]
+    err_hi = [100 * r["success_ci95"][1] - s for s, r in zip(sim, rows)]
+    paper = [100 * ((r.get("paper") or {}).get("success_rate") or 0.0) for r in rows]
+    labels = [f"{_SHORT_LABELS.get(r['experiment'], r['experiment'])}\n"
+              f"{r['vessel_angle_deg']:g}°, {r['shunt_od_mm']:g} mm" for r in rows]  # fmt: skip
+
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * n + 2), 4.5))
+    ax.bar([x - width / 2 for x in xs], sim, width, yerr=[err_lo, err_hi], capsize=3,
+           label="simulation (95% CI)", color="tab:blue")  # fmt: skip
+    ax.bar([x + width / 2 for x in xs], paper, width, label="paper (dVRK)", color="tab:orange")
+    ax.set_xticks(xs, labels, fontsize=8)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 110)
+    ax.set_title("Table I: shunt insertion success, simulation vs paper")
+    ax.legend(loc="lower left", fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_outputs(rows: list[dict[str, Any]], config: dict[str, Any], out_dir: Path) -> dict[str, Path]:
+    """Write table1.json, .csv, .md and .png into ``out_dir``; returns their paths."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {ext: out_dir / f"table1.{ext}" for ext in ("json", "csv", "md", "png")}
+    paths["json"].write_text(json.dumps({"rows": rows, "config": config}, indent=2, allow_nan=False) + "\n")
+    write_csv(rows, paths["csv"])
+    paths["md"].write_text(markdown_table(rows))
+    write_png(rows, paths["png"])
+    return paths
+
+
+# --------------------------------------------------------------------------- running
+
+
+def _run_one(cell: Cell, seed: int, policy: str, perception: str) -> TrialResult:
+    """Worker entry point; imports run_trial lazily so this module imports without it."""
+    from eval.trial import run_trial
+
+    return run_trial(cell, seed, policy=policy, perception=perception)
+
+
+def _init_worker() -> None:
+    """Pool initializer: one thread per worker, and leave Ctrl-C to the parent."""
+    # W workers each starting cpu_count BLAS/torch threads would oversubscribe the cores.
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    # The parent catches KeyboardInterrupt and stops the pool; workers dying on SIGINT
+    # mid-trial would only add tracebacks.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def build_tasks(cells: Iterable[Cell], trials: int, seed: int) -> list[tuple[Cell, int, int]]:
+    """(cell, trial index, seed) for every trial to run."""
+    return [(cell, i, trial_seed(seed, cell, i)) for cell in cells for i in range(trials)]
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Cancel the trials that have not started and kill the workers, so Ctrl-C exits at once."""
+    # ``_processes`` is private (hence getattr), and shutdown() clears it: read it first.
+    workers = list((getattr(pool, "_processes", None) or {}).values())
+    # Cancel through shutdown, not Future.cancel(): on Python 3.11 the pool's manager thread
+    # would otherwise try to fail our cancelled futures when the workers die, and print a traceback.
+    pool.shutdown(wait=False, cancel_futures=True)
+    # Running trials cannot be cancelled; without terminating them, exit would wait for them.
+    for proc in workers:
+        proc.terminate()
+
+
+def _noted(exc: BaseException, cell: Cell, seed: int) -> BaseException:
+    """Say which trial failed, keeping the original exception type and traceback."""
+    exc.add_note(f"in trial {cell.key} seed {seed} (rerun it with eval.trial.run_trial)")
+    return exc
+
+
+def _iter_results(
+    tasks: Sequence[tuple[Cell, int, int]], workers: int, policy: str, perception: str, trial_fn: TrialFn
+) -> Iterator[tuple[int, TrialResult]]:
+    """Yield (task index, TrialResult) as trials finish, inline or in a process pool."""
+    if workers <= 1:
+        for k, (cell, _, seed) in enumerate(tasks):
+            try:
+                res = trial_fn(cell, seed, policy, perception)
+            except Exception as exc:
+                raise _noted(exc, cell, seed)
+            yield k, res
+        return
+    # spawn, not fork: MuJoCo GL contexts and torch thread pools are not fork-safe.
+    pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker)
+    pending: dict[Future, int] = {}
+    try:
+        for k, (cell, _, seed) in enumerate(tasks):
+            pending[pool.submit(trial_fn, cell, seed, policy, perception)] = k
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                k = pending.pop(fut)
+                try:
+                    res = fut.result()
+                except Exception as exc:
+                    cell, _, seed = tasks[k]
+                    raise _noted(exc, cell, seed)
+                yield k, res
+    except BaseException:  # KeyboardInterrupt, a failed trial, or the consumer closing us
+        _stop_pool(pool)
+        raise
+    pool.shutdown(wait=True)
+
+
+def run_table1(
+    cells: Sequence[Cell],
+    trials: int,
+    seed: int,
+    workers: int,
+    policy: str,
+    perception: str,
+    progress: bool = True,
+    *,
+    trial_fn: TrialFn = _run_one,
+) -> list[dict[str, Any]]:
+    """Run ``trials`` episodes of every cell and return one summary row per cell.
+
+    Rows come in TABLE1_CELLS order and each row's trials in index order, so the
+    output does not depend on which worker finished first. ``trial_fn`` exists for
+    tests (it must be picklable when ``workers > 1``).
+    A KeyboardInterrupt cancels pending trials, stops the workers and propagates.
+    """
+    tasks = build_tasks(cells, trials, seed)
+    workers = max(1, min(workers, len(tasks)))
+    results: list[TrialResult | None] = [None] * len(tasks)
+    ok = 0
+    # closing(): stop the pool as soon as we leave, not when the traceback is freed.
+    stream = _iter_results(tasks, workers, policy, perception, trial_fn)
+    bar = tqdm(total=len(tasks), desc="table1", unit="trial", disable=not progress)
+    with closing(stream), bar:
+        for done, (k, res) in enumerate(stream, 1):
+            results[k] = res
+            ok += bool(res.is_success)
+            bar.set_postfix_str(f"success {ok}/{done}", refresh=False)
+            bar.update(1)
+    by_cell: dict[Cell, list[TrialResult]] = {c: [] for c in cells}
+    for (cell, _, _), res in zip(tasks, results):
+        by_cell[cell].append(res)
+    order = [c for c in TABLE1_CELLS if c in by_cell] + [c for c in by_cell if c not in TABLE1_CELLS]
+    return [summarize(c, by_cell[c]) for c in order]
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def parse_cells(spec: str | None) -> list[Cell]:
+    """Cells named by ``--cells``: comma-separated keys or key prefixes, in TABLE1_CELLS order.
+
+    ``dilation_screw`` selects its six cells, ``dilation_screw/30deg`` two, a full key one;
+    ``None``, ``""`` and ``all`` select every cell. Raises ValueError on unknown names.
+    """
+    if spec is None or spec.strip() in ("", "all"):
+        return list(TABLE1_CELLS)
+    chosen: set[Cell] = set()
+    unknown: list[str] = []
+    for token in (t.strip().strip("/") for t in spec.split(",")):
+        if not token:
+            continue
+        # Match on whole path segments so "dilation" does not select "dilation_only".
+        hits = [c for c in TABLE1_CELLS if c.key == token or c.key.startswith(token + "/")]
+        if hits:
+            chosen.update(hits)
+        else:
+            unknown.append(token)
+    if unknown or not chosen:
+        valid = "\n  ".join([*sorted(set(c.experiment for c in TABLE1_CELLS)), *(c.key for c in TABLE1_CELLS)])
+        raise ValueError(f"unknown cell(s): {', '.join(unknown) or repr(spec)}; valid cells or prefixes:\n  {valid}")
+    return [c for c in TABLE1_CELLS if c in chosen]
+
+
+def _cells_arg(spec: str) -> list[Cell]:
+    try:
+        return parse_cells(spec)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="avsi-eval table1",
+        description="Reproduce the paper's Table I in simulation and compare with the paper.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="cells: " + ", ".join(c.key for c in TABLE1_CELLS),
+    )
+    parser.add_argument("--trials", type=_positive_int, default=20, help="trials per cell (default: 20, as the paper)")
+    parser.add_argument("--seed", type=int, default=0, help="base seed (default: 0)")
+    parser.add_argument("--workers", type=_positive_int, default=os.cpu_count() or 1,
+                        help="worker processes; 1 runs inline (default: cpu count)")  # fmt: skip
+    parser.add_argument("--cells", type=_cells_arg, default=list(TABLE1_CELLS),
+                        help="comma-separated cell keys or prefixes, e.g. dilation_screw or "
+                             "dilation_screw/30deg/14mm (default: all)")  # fmt: skip
+    parser.add_argument("--policy", default="scripted", help="'scripted' or a path to a trained model")
+    parser.add_argument("--perception", default="oracle", help="perception mode (default: oracle)")
+    parser.add_argument("--out", type=Path, default=Path("results"), help="output folder (default: results/)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def _version(dist: str) -> str | None:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def run_config(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
+    """What is needed to rerun and trust a table: arguments, versions, time."""
+    return {
+        "argv": list(argv),
+        "trials": args.trials,
+        "seed": args.seed,
+        "workers": args.workers,
+        "cells": [c.key for c in args.cells],
+        "policy": args.policy,
+        "perception": args.perception,
+        "out": str(args.out),
+        "versions": {d: _version(d) for d in ("avsi-gym", "mujoco", "gymnasium", "numpy")},
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "timestamp": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``avsi-eval table1``: run, write outputs, print the Markdown table."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    config = run_config(args, argv)
+    try:
+        rows = run_table1(args.cells, args.trials, args.seed, args.workers, args.policy,
+                          args.perception, progress=not args.no_progress)  # fmt: skip
+    except KeyboardInterrupt:
+        print("\ninterrupted: pending trials cancelled, nothing written", file=sys.stderr)
+        return 130
+    paths = write_outputs(rows, config, args.out)
+    print(markdown_table(rows), end="")
+    print(f"\nwrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

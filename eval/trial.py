@@ -1,0 +1,130 @@
+"""One Table I trial: a cell of the table, a seed, a policy -> what happened.
+
+This module is the single place where an evaluation builds an env and rolls a
+policy through one episode; ``table1``, ``video`` and ``bench`` all call it.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import asdict, dataclass
+
+EXPERIMENTS = ("no_dilation", "dilation_only", "dilation_screw")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One row of the paper's Table I."""
+
+    experiment: str  # one of EXPERIMENTS
+    vessel_angle_deg: float
+    shunt_od_mm: float
+
+    @property
+    def key(self) -> str:
+        return f"{self.experiment}/{self.vessel_angle_deg:g}deg/{self.shunt_od_mm:g}mm"
+
+
+TABLE1_CELLS: tuple[Cell, ...] = (
+    Cell("no_dilation", 0, 8),
+    Cell("no_dilation", 0, 14),
+    Cell("dilation_only", 0, 8),
+    Cell("dilation_only", 0, 14),
+    Cell("dilation_screw", 0, 8),
+    Cell("dilation_screw", 0, 14),
+    Cell("dilation_screw", 15, 8),
+    Cell("dilation_screw", 15, 14),
+    Cell("dilation_screw", 30, 8),
+    Cell("dilation_screw", 30, 14),
+)
+
+
+def trial_seed(base_seed: int, cell: Cell, index: int) -> int:
+    """Seed of trial ``index`` of ``cell``: stable across runs, machines and Python versions."""
+    return (zlib.crc32(f"{base_seed}|{cell.key}|{index}".encode()) ^ (base_seed * 0x9E3779B1)) & 0x7FFFFFFF
+
+
+@dataclass(frozen=True)
+class TrialResult:
+    experiment: str
+    vessel_angle_deg: float
+    shunt_od_mm: float
+    seed: int
+    is_success: bool
+    failure_mode: str | None  # "D", "S" or None
+    trial_time_s: float
+    peak_strain: float
+    sim_unstable: bool
+    steps: int
+    wall_time_s: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def make_policy(policy: str, env, experiment: str):
+    """The scripted baseline (with the cell's ablation) or a trained model file."""
+    from policies.scripted import ScriptedConfig, ScriptedPolicy
+
+    if policy == "scripted":
+        config = ScriptedConfig(dilate=experiment != "no_dilation", screw=experiment == "dilation_screw")
+        return ScriptedPolicy.for_env(env, config)
+    raise ValueError(f"unknown policy {policy!r}: only 'scripted' is available in this release")
+
+
+def make_env(cell: Cell, perception: str = "oracle", render_mode: str | None = None, **kwargs):
+    import gymnasium as gym
+
+    import avsi_gym  # noqa: F401  (registers the envs)
+
+    return gym.make(
+        "AVSI/ShuntInsertion-v0",
+        shunt_od_mm=cell.shunt_od_mm,
+        vessel_angle_deg=cell.vessel_angle_deg,
+        perception=perception,
+        render_mode=render_mode,
+        **kwargs,
+    )
+
+
+def run_episode(env, policy, seed: int, on_step=None) -> tuple[dict, int]:
+    """Roll ``policy`` through one episode; returns the final info and the step count."""
+    obs, info = env.reset(seed=seed)
+    episode_start = True
+    steps = 0
+    while True:
+        action, _ = policy.predict(obs, episode_start=[episode_start], deterministic=True)
+        episode_start = False
+        obs, _, terminated, truncated, info = env.step(action)
+        steps += 1
+        if on_step is not None:
+            on_step(env)
+        if terminated or truncated:
+            return info, steps
+
+
+def run_trial(cell: Cell, seed: int, policy: str = "scripted", perception: str = "oracle") -> TrialResult:
+    """One seeded Table I trial of ``cell``."""
+    import time
+
+    env = make_env(cell, perception)
+    try:
+        agent = make_policy(policy, env, cell.experiment)
+        start = time.perf_counter()
+        info, steps = run_episode(env, agent, seed)
+        wall = time.perf_counter() - start
+    finally:
+        env.close()
+    return TrialResult(
+        experiment=cell.experiment,
+        vessel_angle_deg=cell.vessel_angle_deg,
+        shunt_od_mm=cell.shunt_od_mm,
+        seed=seed,
+        is_success=bool(info["is_success"]),
+        failure_mode=info["failure_mode"],
+        trial_time_s=float(info["trial_time_s"]),
+        peak_strain=float(info["peak_strain"]),
+        sim_unstable=bool(info["sim_unstable"]),
+        steps=steps,
+        wall_time_s=wall,
+    )
