@@ -32,12 +32,17 @@ MIN_ENGAGEMENT = 1.0 * MM
 GRIP_FORCE_FULL = 5.0
 """Largest pull, N, the closed jaw's friction holds on a fully engaged rim
 (a few newtons of clamping on rubber with friction near 1)."""
-FULL_ENGAGEMENT = 2.5 * MM
+FULL_ENGAGEMENT = 1.5 * MM
 """Rim height between the fingers at which the grip reaches its full strength;
 a shallower bite holds proportionally less, so a grasp planned too high slips."""
 MAX_SPEED_FOR_STABLE = 5.0
 """Any body moving faster than this (m/s) in a scene whose arms move at cm/s
 means the integration has diverged."""
+_DIVERGENCE_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+)
 
 
 def rotation_vector_to_matrix(w: np.ndarray) -> np.ndarray:
@@ -228,18 +233,15 @@ class AVSISim:
 
     def _check_stable(self) -> None:
         d = self.data
+        # MuJoCo resets a diverged state to qpos0 by itself and only counts a
+        # warning; a silent reset must not pass for physics, so count them.
+        if any(d.warning[w].number for w in _DIVERGENCE_WARNINGS):
+            raise SimUnstable("MuJoCo detected a diverged state (bad qpos, qvel or qacc)")
         if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
             raise SimUnstable("non-finite physics state")
-        if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0:
-            raise SimUnstable("MuJoCo reported bad accelerations")
-        nv_free = self.flex_vert_adr
-        speed = np.abs(d.qvel).max() if d.qvel.size else 0.0
-        if speed > MAX_SPEED_FOR_STABLE * 50:  # hinges may spin fast; slides may not
-            raise SimUnstable(f"runaway velocity {speed:.1f}")
-        vel = d.cvel[:, 3:]
-        if np.abs(vel).max() > MAX_SPEED_FOR_STABLE:
-            raise SimUnstable(f"a body moved at {np.abs(vel).max():.1f} m/s")
-        del nv_free
+        speed = float(np.abs(d.cvel[:, 3:]).max())
+        if speed > MAX_SPEED_FOR_STABLE:
+            raise SimUnstable(f"a body moved at {speed:.1f} m/s")
 
     # ---------------------------------------------------------------- grasps
     def _update_grasps(self) -> None:

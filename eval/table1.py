@@ -186,8 +186,9 @@ def write_png(rows: list[dict[str, Any]], path: Path) -> None:
     xs = list(range(n))
     width = 0.38
     sim = [100 * (r["success_rate"] or 0.0) for r in rows]
-    err_lo = [s - 100 * r["success_ci95"][0] for s, r in zip(sim, rows)]
-    err_hi = [100 * r["success_ci95"][1] - s for s, r in zip(sim, rows)]
+    # Clamped at 0: the Wilson bounds can sit a rounding error inside the rate.
+    err_lo = [max(0.0, s - 100 * r["success_ci95"][0]) for s, r in zip(sim, rows)]
+    err_hi = [max(0.0, 100 * r["success_ci95"][1] - s) for s, r in zip(sim, rows)]
     paper = [100 * ((r.get("paper") or {}).get("success_rate") or 0.0) for r in rows]
     labels = [f"{_SHORT_LABELS.get(r['experiment'], r['experiment'])}\n"
               f"{r['vessel_angle_deg']:g}°, {r['shunt_od_mm']:g} mm" for r in rows]  # fmt: skip
@@ -195,12 +196,13 @@ def write_png(rows: list[dict[str, Any]], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * n + 2), 4.5))
     ax.bar([x - width / 2 for x in xs], sim, width, yerr=[err_lo, err_hi], capsize=3,
            label="simulation (95% CI)", color="tab:blue")  # fmt: skip
-    ax.bar([x + width / 2 for x in xs], paper, width, label="paper (dVRK)", color="tab:orange")
+    ax.bar([x + width / 2 for x in xs], paper, width, label="paper (dVRK, n=20)", color="tab:orange")
     ax.set_xticks(xs, labels, fontsize=8)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 110)
-    ax.set_title("Table I: shunt insertion success, simulation vs paper")
-    ax.legend(loc="lower left", fontsize=8)
+    ax.set_title("Table I: shunt insertion success, simulation vs paper", pad=24)
+    # Above the axes: inside, it would hide bars at 0% or 100%.
+    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=2, fontsize=8, frameon=False)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -10,7 +10,7 @@ ARM_ACTION_TABLE = """
 Values outside [-1, 1] are clipped; NaN or infinite values raise `ValueError`.
 The setpoint stays inside the arm's workspace box and within 5 mm of the
 measured tip (the dVRK faults rather than winding up tracking error). With the
-defaults, `max_speed` = 0.02 m/s, `max_angular_speed` = 1 rad/s and
+defaults, `max_speed` = 0.025 m/s, `max_angular_speed` = 1 rad/s and
 `control_dt` = 0.04 s.
 """
 
@@ -57,7 +57,7 @@ CONSTRUCTOR_TABLE = """
 | `noise`            | True       | the paper's error sources: depth noise, arm calibration, rim irregularity, holder jitter |
 | `render_mode`      | None       | `"rgb_array"`, `"depth_array"` (metres) or `"rgbd_tuple"` from the paper's camera |
 | `width`, `height`  | 320, 200   | render resolution |
-| `control_dt`       | 0.04       | seconds per `step` (physics runs at 2 ms) |
+| `control_dt`       | 0.04       | seconds per `step` (physics runs at 4 ms) |
 | `time_limit_s`     | per env    | simulated seconds before truncation |
 | `scene`            | None       | a full `avsi_gym.scene.SceneSpec` to start from |
 """

@@ -14,11 +14,11 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT, STAGES, matrix_to_quat
+from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT, STAGES, matrix_to_quat, observation_bounds
 from avsi_gym.motion import ARM_ACTION_DIM, Phase, PhaseSequencer, Waypoint, action_to_jaw, dilation_phases, jaw_to_action
 from avsi_gym.outcome import shunt_enclosure
 from avsi_gym.perception.oracle import OraclePerception, RimEstimate
-from avsi_gym.scene.builder import camera_pose
+from avsi_gym.scene.builder import camera_pose, vessel_frame
 from avsi_gym.scene.spec import DEG, MM, NoiseSpec, SceneSpec, ShuntSpec, VesselSpec
 from avsi_gym.scene.vessel import RimIrregularity
 from avsi_gym.sim import AVSISim, SimUnstable
@@ -84,7 +84,8 @@ class AVSIEnv(gym.Env):
         self.dilate = bool(dilate)
         n_act = ARM_ACTION_DIM * len(self.active_arms)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(n_act,), dtype=np.float32)
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float64)
+        low, high = observation_bounds()
+        self.observation_space = spaces.Box(low, high, dtype=np.float64)
         self.sim: AVSISim | None = None
         self._renderer: mujoco.Renderer | None = None
         self._renderer_model: mujoco.MjModel | None = None
@@ -272,11 +273,17 @@ class AVSIEnv(gym.Env):
 
     def _evaluate(self) -> None:
         sim, shunt = self.sim, self.scene.shunt
-        mesh = sim.mesh
+        vessel = self.scene.vessel
+        # The lumen continues below the flex into the rigid mount cup: close the
+        # surface just under the cup's floor (a shunt resting on the floor is
+        # inside), one ring below the clamped ring.
+        vertices = sim.vertex_positions()
+        axis = vessel_frame(self.scene)[0][:, 2]
+        floor_ring = vertices[: vessel.n_around] - (vessel.lumen_depth + 2.0 * MM - vessel.free_length) * axis
         result = shunt_enclosure(
-            sim.vertex_positions(),
-            mesh.n_rings,
-            self.scene.vessel.n_around,
+            np.concatenate([floor_ring, vertices]),
+            sim.mesh.n_rings + 1,
+            vessel.n_around,
             sim.shunt_pose(),
             0.5 * shunt.outer_diameter,
             shunt.length - shunt.grip_offset,

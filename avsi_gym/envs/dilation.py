@@ -13,7 +13,7 @@ class DilationEnv(AVSIEnv):
     `Box(-1, 1, (7,), float32)`: PSM1 only. PSM2 holds the shunt still.
     {_docs.ARM_ACTION_TABLE}
     ## Observation space
-    `Box(-inf, inf, (38,), float64)`:
+    `Box(low, high, (38,), float64)`, positions within +-1 m of the world origin:
     {_docs.OBSERVATION_TABLE}
     ## Rewards
     1 when the episode ends in success, else 0 (sparse).

@@ -15,7 +15,7 @@ class InsertionEnv(AVSIEnv):
     `Box(-1, 1, (14,), float32)`: PSM1 (0-6) then PSM2 (7-13).
     {_docs.ARM_ACTION_TABLE}
     ## Observation space
-    `Box(-inf, inf, (38,), float64)`:
+    `Box(low, high, (38,), float64)`, positions within +-1 m of the world origin:
     {_docs.OBSERVATION_TABLE}
     ## Rewards
     1 when the episode ends in success, else 0 (sparse).

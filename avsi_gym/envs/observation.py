@@ -33,6 +33,25 @@ for _name, _size in (
     _offset += _size
 OBS_DIM = _offset
 
+# Physical bounds of each entry (world positions lie within a metre of the origin).
+_BOUNDS = {
+    "rim_radius": (0.0, 0.05),
+    "rim_found": (0.0, 1.0),
+    "psm1_jaw": (-np.pi, np.pi),
+    "psm2_jaw": (-np.pi, np.pi),
+    "stage": (0.0, 1.0),
+    "shunt_od": (0.0, 0.05),
+    "time_fraction": (0.0, 1.0),
+}
+
+
+def observation_bounds() -> tuple[np.ndarray, np.ndarray]:
+    low, high = -np.ones(OBS_DIM), np.ones(OBS_DIM)
+    for name, (lo, hi) in _BOUNDS.items():
+        a, b = OBS_LAYOUT[name]
+        low[a:b], high[a:b] = lo, hi
+    return low, high
+
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     w, x, y, z = q / np.linalg.norm(q)

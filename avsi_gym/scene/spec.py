@@ -39,7 +39,7 @@ class VesselSpec:
     inner_diameter: float = 15.0 * MM
     wall_thickness: float = 1.5 * MM
     """Thickness of the rim as seen and touched: the flex collision radius is half of it."""
-    elastic_thickness: float = 0.25 * MM
+    elastic_thickness: float = 0.2 * MM
     """Thickness that carries the elastic load. A balloon tube-top is a 1.5 mm
     rolled bead on a wall of a few tenths of a millimetre; modelling the whole
     wall at 1.5 mm would make it several times too stiff to stretch or buckle."""
@@ -116,7 +116,7 @@ class ArmSpec:
     """Rotation of the tip frame about world z at the start (applied at reset)."""
     workspace_half_extent: tuple[float, float, float] = (0.06, 0.06, 0.05)
     """Half-sizes of the tip's workspace box, centred on the rim centre."""
-    max_speed: float = 0.02
+    max_speed: float = 0.025
     """Cartesian speed limit of the tip, m/s (the dVRK's default trajectory limit
     for careful tissue work is a few cm/s)."""
     max_angular_speed: float = 1.0
@@ -197,7 +197,7 @@ class SceneSpec:
     camera: CameraSpec = field(default_factory=CameraSpec)
     vessel_angle: float = 0.0
     """Tilt of the vessel about world x, radians (the paper: 0, 15, 30 deg)."""
-    timestep: float = 0.002
+    timestep: float = 0.004
     """Physics step, seconds."""
 
     def __post_init__(self) -> None:
