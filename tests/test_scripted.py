@@ -1,0 +1,101 @@
+"""The paper's scripted controller reaches its goals (Meta-World style), and Table I runs end to end."""
+
+from __future__ import annotations
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import avsi_gym  # noqa: F401
+from eval.trial import Cell, make_env, make_policy, run_episode, run_trial, trial_seed
+from policies.scripted import ScriptedConfig, ScriptedPolicy
+
+
+def test_scripted_full_task_succeeds_without_noise():
+    """With the error sources switched off, the paper's chamfer + screw insertion seats the 8 mm shunt."""
+    cell = Cell("dilation_screw", 0, 8)
+    env = make_env(cell, noise=False)
+    info, steps = run_episode(env, make_policy("scripted", env, cell.experiment), seed=0)
+    assert info["is_success"], info["events"]
+    assert info["failure_mode"] is None
+    assert 10.0 < info["trial_time_s"] < 20.0  # the paper's trials took 9-15 s
+    assert 0.05 < info["peak_strain"] < 2.0  # dilation really stretches the wall
+
+
+def test_scripted_no_dilation_small_shunt_succeeds_on_noisy_seeds():
+    """The paper's easiest cell (20/20 on the robot): most noisy seeds must succeed."""
+    cell = Cell("no_dilation", 0, 8)
+    results = [run_trial(cell, trial_seed(0, cell, i)) for i in range(3)]
+    assert sum(r.is_success for r in results) >= 2, results
+
+
+def test_scripted_large_shunt_succeeds_on_some_noisy_seeds():
+    """14 mm at 0 deg with dilation and screw: the paper got 16/20; the simulation
+    gets about half (see the README), so at least one of four seeds must succeed."""
+    cell = Cell("dilation_screw", 0, 14)
+    results = [run_trial(cell, trial_seed(0, cell, i)) for i in range(4)]
+    assert any(r.is_success for r in results), results
+    assert all(r.failure_mode in (None, "D", "S") for r in results)
+
+
+def test_scripted_dilation_env_reaches_the_paper_pull():
+    env = gym.make("AVSI/Dilation-v0", noise=False)
+    policy = ScriptedPolicy.for_env(env)
+    info, _ = run_episode(env, policy, seed=0)
+    assert info["is_success"] and info["failure_mode"] is None
+    assert info["dilation_pull_m"] >= 0.9 * (2 / 3) * 16.5e-3
+
+
+def test_scripted_insertion_env_from_the_env_dilation():
+    env = gym.make("AVSI/Insertion-v0", shunt_od_mm=8, noise=False)
+    info, _ = run_episode(env, ScriptedPolicy.for_env(env), seed=0)
+    assert info["is_success"], info["events"]
+
+
+def test_a_missed_grasp_is_failure_d():
+    """A grasp planned 4 mm above the rim closes on air: the paper's dilation failure."""
+    env = make_env(Cell("dilation_screw", 0, 8), noise=False)
+    policy = make_policy("scripted", env, "dilation_screw")
+    obs, _ = env.reset(seed=0)
+    obs = obs.copy()
+    obs[7:10] += 4e-3 * obs[3:6]  # the grasp point, lifted along the rim normal
+    done, start = False, True
+    while not done:
+        action, _ = policy.predict(obs, episode_start=[start])
+        start = False
+        next_obs, _, terminated, truncated, info = env.step(action)
+        obs = next_obs.copy()
+        obs[7:10] += 4e-3 * obs[3:6]
+        done = terminated or truncated
+    assert info["failure_mode"] == "D" and not info["is_success"]
+    assert any("closed on nothing" in e for e in info["events"])
+
+
+def test_predict_handles_batches_like_sb3():
+    env = gym.make("AVSI/ShuntInsertion-v0", shunt_od_mm=8)
+    policy = ScriptedPolicy.for_env(env, ScriptedConfig(screw=False))
+    obs = np.stack([env.reset(seed=s)[0] for s in (0, 1)])
+    actions, state = policy.predict(obs, episode_start=np.array([True, True]))
+    assert actions.shape == (2, 14) and state is None
+    assert np.all(np.abs(actions) <= 1.0)
+    single, _ = policy.predict(obs[0])
+    assert single.shape == (14,)
+
+
+def test_table1_cli_end_to_end(tmp_path):
+    from eval.table1 import main
+
+    main(["--trials", "1", "--cells", "no_dilation/0deg/8mm", "--workers", "1", "--out", str(tmp_path),
+          "--no-progress"])
+    table = json.loads((tmp_path / "table1.json").read_text())
+    (row,) = table["rows"]
+    assert row["experiment"] == "no_dilation" and row["attempts"] == 1
+    assert row["successes"] in (0, 1) and row["paper"]["success_rate"] == 1.0
+    assert 5.0 < row["avg_trial_time_s"] < 15.0
+    for name in ("table1.csv", "table1.md", "table1.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    # The trial can be re-run from its seed and gives the same verdict.
+    again = run_trial(Cell("no_dilation", 0, 8), row["seeds"][0])
+    assert again.is_success == bool(row["successes"])
