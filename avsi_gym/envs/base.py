@@ -202,7 +202,7 @@ class AVSIEnv(gym.Env):
             self.sim_unstable = True
             self.outcome = {"is_success": False, "failure_mode": self._failure_mode(False), "reason": str(err)}
             self.done = True
-            return self._last_obs, 0.0, False, True, self._get_info()
+            return self._last_obs.copy(), 0.0, False, True, self._get_info()
         elapsed = self.sim.time - self.t_start
         if not terminated and elapsed >= self.time_limit_s - 1e-9:
             truncated = True
