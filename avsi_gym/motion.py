@@ -89,15 +89,34 @@ def reached(T_world_tip: np.ndarray, jaw: float, wp: Waypoint) -> bool:
     return True
 
 
+TIMEOUT_SLACK = 1.5
+"""A phase gives up after this multiple of its nominal duration (plus half a
+second): like the dVRK's ``move_cp``, a motion blocked by contact ends when its
+trajectory has had its time, instead of pushing forever."""
+
+
 @dataclass(frozen=True)
 class Phase:
-    """Waypoints for both arms, done when both are reached and ``dwell`` has passed."""
+    """Waypoints for both arms, done when both are reached and ``dwell`` has passed,
+    or when ``timeout`` (default: derived from distance and speed) runs out."""
 
     name: str
     psm1: Waypoint | None = None
     psm2: Waypoint | None = None
     dwell: float = 0.0
-    timeout: float = 6.0
+    timeout: float | None = None
+
+
+def nominal_duration(T_world_tip: np.ndarray, wp: Waypoint, spec: ArmSpec) -> float:
+    """Seconds a straight, speed-limited move from ``T_world_tip`` to ``wp`` takes."""
+    seconds = 0.0
+    if wp.position is not None:
+        dist = float(np.linalg.norm(np.asarray(wp.position) - T_world_tip[:3, 3]))
+        seconds = max(seconds, dist / (wp.speed * spec.max_speed))
+    if wp.rotation is not None:
+        angle = float(np.linalg.norm(rotation_vector(np.asarray(wp.rotation) @ T_world_tip[:3, :3].T)))
+        seconds = max(seconds, angle / (wp.speed * spec.max_angular_speed))
+    return seconds
 
 
 class PhaseSequencer:
@@ -107,6 +126,7 @@ class PhaseSequencer:
         self.phases = phases
         self.index = 0
         self.phase_time = 0.0
+        self.phase_timeout: float | None = None
         self.jaw_goal: dict[str, float | None] = {"psm1": None, "psm2": None}
 
     @property
@@ -130,14 +150,26 @@ class PhaseSequencer:
             goal = self.jaw_goal[name] if self.jaw_goal[name] is not None else jaws[name]
             actions[name] = arm_action(poses[name], goal, wp or Waypoint(), specs[name], control_dt)
         if not self.done:
+            if self.phase_timeout is None:
+                self.phase_timeout = self._timeout(phase, poses, specs)
             self.phase_time += control_dt
             arrived = all(
                 getattr(phase, n) is None or reached(poses[n], jaws[n], getattr(phase, n)) for n in ("psm1", "psm2")
             )
-            if (arrived and self.phase_time >= phase.dwell) or self.phase_time >= phase.timeout:
+            if (arrived and self.phase_time >= phase.dwell) or self.phase_time >= self.phase_timeout:
                 self.index += 1
                 self.phase_time = 0.0
+                self.phase_timeout = None
         return actions
+
+    @staticmethod
+    def _timeout(phase: Phase, poses: dict[str, np.ndarray], specs: dict[str, ArmSpec]) -> float:
+        if phase.timeout is not None:
+            return phase.timeout
+        durations = [
+            nominal_duration(poses[n], getattr(phase, n), specs[n]) for n in ("psm1", "psm2") if getattr(phase, n)
+        ]
+        return TIMEOUT_SLACK * max(durations, default=0.0) + 0.5 + phase.dwell
 
 
 def dilation_phases(plan: GraspPlan, rim_diameter: float, spec: ArmSpec) -> list[Phase]:
@@ -150,5 +182,5 @@ def dilation_phases(plan: GraspPlan, rim_diameter: float, spec: ArmSpec) -> list
         Phase("pre_grasp", psm1=Waypoint(plan.pre_grasp_point, R, jaw=spec.jaw_open)),
         Phase("approach", psm1=Waypoint(plan.grasp_point, R, speed=0.5)),
         Phase("grasp", psm1=Waypoint(plan.grasp_point, R, jaw=spec.jaw_closed), dwell=0.4),
-        Phase("dilate", psm1=Waypoint(pull_target, R, speed=0.25), timeout=8.0),
+        Phase("dilate", psm1=Waypoint(pull_target, R, speed=0.25)),
     ]

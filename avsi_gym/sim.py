@@ -18,7 +18,7 @@ import numpy as np
 
 from avsi_gym.scene.builder import FINGER_LENGTH, JAW_CENTRE_TO_TIPS, build_mjcf, vessel_frame
 from avsi_gym.scene.spec import MM, ArmSpec, SceneSpec
-from avsi_gym.scene.vessel import RimIrregularity, VesselMesh
+from avsi_gym.scene.vessel import RimIrregularity
 
 JAW_CLOSED_THRESHOLD = 10.0 * np.pi / 180.0
 """A jaw whose measured angle falls below this counts as closed."""
@@ -29,9 +29,6 @@ CAPTURE_HALF_LENGTH = 1.6 * MM
 """Along the jaw's width: the nearest rim vertex is at most half a segment away."""
 MIN_ENGAGEMENT = 1.0 * MM
 """The rim must reach at least this far between the fingers for the jaw to hold it."""
-GRIP_FORCE_FULL = 5.0
-"""Largest pull, N, the closed jaw's friction holds on a fully engaged rim
-(a few newtons of clamping on rubber with friction near 1)."""
 FULL_ENGAGEMENT = 1.5 * MM
 """Rim height between the fingers at which the grip reaches its full strength;
 a shallower bite holds proportionally less, so a grasp planned too high slips."""
@@ -170,8 +167,7 @@ class AVSISim:
         p0 = np.asarray(spec.start_position, dtype=float)
         c, s = np.cos(spec.start_yaw), np.sin(spec.start_yaw)
         R0 = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        arm = ArmState(spec, np.asarray(offset, dtype=float), p0 - offset, R0, spec.jaw_open)
-        arm.yaw_target = spec.start_yaw
+        arm = ArmState(spec, np.asarray(offset, dtype=float), p0 - offset, R0, spec.jaw_open, yaw_target=spec.start_yaw)
         # Start the servos at the commanded pose so nothing jumps at t = 0.
         q = self.model.jnt_qposadr
         name = spec.name
@@ -180,7 +176,6 @@ class AVSISim:
             self.data.qpos[q[self.model.joint(f"{name}_{axis}").id]] = value
         if name == "psm2":
             self._place_shunt_in_jaw()
-        arm.jaw_set = spec.jaw_open
         return arm
 
     def _place_shunt_in_jaw(self) -> None:
@@ -273,7 +268,7 @@ class AVSISim:
         self.data.eq_active[eq] = 1
         ev.psm1_grasp_vertex = vertex
         ev.psm1_grasp_time = float(self.data.time)
-        ev.psm1_grip_limit = GRIP_FORCE_FULL * min(1.0, engagement / FULL_ENGAGEMENT)
+        ev.psm1_grip_limit = self.arms["psm1"].spec.grip_force * min(1.0, engagement / FULL_ENGAGEMENT)
         ev.history.append(
             f"{self.data.time:.2f}s psm1 grasped rim vertex {vertex} "
             f"({engagement / MM:.1f} mm bite, holds {ev.psm1_grip_limit:.1f} N)"

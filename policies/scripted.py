@@ -23,7 +23,7 @@ import numpy as np
 from avsi_gym.envs.observation import ObsView
 from avsi_gym.motion import Phase, PhaseSequencer, Waypoint, dilation_phases
 from avsi_gym.perception.grasp import GraspPlan
-from avsi_gym.scene.spec import DEG, MM, ArmSpec, SceneSpec, ShuntSpec
+from avsi_gym.scene.spec import DEG, MM, ArmSpec, SceneSpec
 
 
 @dataclass(frozen=True)
@@ -183,4 +183,4 @@ class ScriptedPolicy:
         self._sequencers = []
 
 
-__all__ = ["ScriptedConfig", "ScriptedPolicy", "ShuntSpec"]
+__all__ = ["ScriptedConfig", "ScriptedPolicy"]

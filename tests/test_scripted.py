@@ -6,7 +6,6 @@ import json
 
 import gymnasium as gym
 import numpy as np
-import pytest
 
 import avsi_gym  # noqa: F401
 from eval.trial import Cell, make_env, make_policy, run_episode, run_trial, trial_seed

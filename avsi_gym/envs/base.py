@@ -15,11 +15,19 @@ import numpy as np
 from gymnasium import spaces
 
 from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT, STAGES, matrix_to_quat, observation_bounds
-from avsi_gym.motion import ARM_ACTION_DIM, Phase, PhaseSequencer, Waypoint, action_to_jaw, dilation_phases, jaw_to_action
+from avsi_gym.motion import (
+    ARM_ACTION_DIM,
+    Phase,
+    PhaseSequencer,
+    Waypoint,
+    action_to_jaw,
+    dilation_phases,
+    jaw_to_action,
+)
 from avsi_gym.outcome import shunt_enclosure
 from avsi_gym.perception.oracle import OraclePerception, RimEstimate
 from avsi_gym.scene.builder import camera_pose, vessel_frame
-from avsi_gym.scene.spec import DEG, MM, NoiseSpec, SceneSpec, ShuntSpec, VesselSpec
+from avsi_gym.scene.spec import DEG, MM, NoiseSpec, SceneSpec
 from avsi_gym.scene.vessel import RimIrregularity
 from avsi_gym.sim import AVSISim, SimUnstable
 
@@ -215,14 +223,16 @@ class AVSIEnv(gym.Env):
     # ------------------------------------------------------- stages & outcome
     def _update_stage(self) -> None:
         sim = self.sim
-        if self.stage == "dilation" and self.task == "full":
-            moved = np.linalg.norm(sim.arms["psm2"].p_set - (np.asarray(sim.arms["psm2"].spec.start_position)
-                                                             - sim.arms["psm2"].calibration_offset))
-            if moved > 5.0 * MM:
-                self.stage = "insertion"
+        if self.stage == "dilation" and self.task == "full" and self._psm2_setpoint_travel() > 5.0 * MM:
+            self.stage = "insertion"
         if self.stage != "release" and self.task != "dilation" and not sim.shunt_held:
             self.stage = "release"
             self.rim_held_at_release = sim.psm1_holding
+
+    def _psm2_setpoint_travel(self) -> float:
+        arm = self.sim.arms["psm2"]
+        start = np.asarray(arm.spec.start_position) - arm.calibration_offset
+        return float(np.linalg.norm(arm.p_set - start))
 
     def _dilation_target(self) -> float:
         return (2.0 / 3.0) * 2.0 * self.scene.vessel.mid_radius
@@ -386,5 +396,3 @@ class AVSIEnv(gym.Env):
         state["_renderer_model"] = None
         return state
 
-
-__all__ = ["AVSIEnv", "ARMS", "VesselSpec", "ShuntSpec"]

@@ -19,10 +19,11 @@ arms: the arms act on it only through the grasp constraint.
 from __future__ import annotations
 
 import math
+
 import numpy as np
 
 from avsi_gym.scene.spec import ArmSpec, SceneSpec
-from avsi_gym.scene.vessel import VesselMesh, build_vessel_mesh, RimIrregularity
+from avsi_gym.scene.vessel import RimIrregularity, VesselMesh, build_vessel_mesh
 
 JAW_CENTRE_TO_TIPS = 3.0e-3
 """The tip frame sits at the jaw's grasp centre, this far above the finger tips."""
@@ -132,7 +133,7 @@ def _shunt_xml(spec: SceneSpec) -> str:
       <inertial pos="0 0 {centre_z:.9g}" mass="{m:.9g}" diaginertia="{i_trans:.6g} {i_trans:.6g} {i_axial:.6g}"/>
       <geom name="shunt_wall" type="cylinder" size="{ro:.9g} {0.5 * sh.length:.9g}" pos="0 0 {centre_z:.9g}"
             contype="2" conaffinity="1" condim="3" friction="{sh.friction:g} 0.005 0.0001"
-            solref="0.008 1" rgba="0.85 0.92 0.95 0.55" group="0"/>
+            solref="-1e8 -2e4" rgba="0.85 0.92 0.95 0.55" group="0"/>
       <site name="shunt_leading_end" pos="0 0 {sh.grip_offset - sh.length:.9g}" size="0.0005" group="4"/>
       <site name="shunt_trailing_end" pos="0 0 {sh.grip_offset:.9g}" size="0.0005" group="4"/>
     </body>"""
@@ -205,7 +206,7 @@ def _vessel_bodies_xml(spec: SceneSpec, mesh: VesselMesh) -> tuple[str, str, lis
           vertex="{_fmt(local)}"
           element="{_fmt(mesh.triangles)}">
       <contact contype="2" conaffinity="2" condim="3" friction="{v.friction:g} 0.005 0.0001"
-               selfcollide="none" solref="0.008 1" solimp="0.95 0.99 0.0002"/>
+               selfcollide="none" solref="-1e8 -2e4" solimp="0.95 0.99 0.0002"/>
       <elasticity young="{v.young:g}" poisson="{v.poisson:g}" thickness="{v.elastic_thickness:g}"
                   damping="{v.damping:g}" elastic2d="both"/>
     </flex>
@@ -259,7 +260,7 @@ def build_mjcf(spec: SceneSpec, irregularity: RimIrregularity | None = None) -> 
     xml = f"""<mujoco model="avsi">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{spec.timestep:g}" integrator="discrete" solver="Newton" iterations="30"
-          ls_iterations="12" cone="pyramidal"/>
+          ls_iterations="12" cone="{spec.cone}"/>
   <statistic extent="0.2" center="{_fmt(spec.vessel.rim_centre)}"/>
   <visual>
     <global offwidth="1920" offheight="1200"/>
@@ -283,7 +284,7 @@ def build_mjcf(spec: SceneSpec, irregularity: RimIrregularity | None = None) -> 
   </worldbody>
   {flex}
   <equality>
-    <weld name="psm2_holds_shunt" body1="psm2_tool" body2="shunt" solref="0.008 1"/>
+    <weld name="psm2_holds_shunt" body1="psm2_tool" body2="shunt" solref="-1e8 -2e4"/>
     {chr(10).join("    " + e for e in grasp_eqs)}
   </equality>
   <contact>

@@ -37,6 +37,9 @@ class VesselSpec:
     """
 
     inner_diameter: float = 15.0 * MM
+    rim_inner_diameter: float = 14.2 * MM
+    """Inner diameter at the rim itself. A balloon's tube-top ends in a bead of
+    rolled latex, which can narrow the opening below the tube's diameter."""
     wall_thickness: float = 1.5 * MM
     """Thickness of the rim as seen and touched: the flex collision radius is half of it."""
     elastic_thickness: float = 0.2 * MM
@@ -64,8 +67,9 @@ class VesselSpec:
     frequencies the arms never excite. Documented in the README."""
     damping: float = 0.01
     """Rayleigh damping of the elasticity, seconds (latex is visco-elastic)."""
-    friction: float = 0.9
-    """Latex on PVC sliding friction."""
+    friction: float = 1.5
+    """Latex on PVC sliding friction: dry rubber on smooth plastic grips with
+    coefficients of 1-2, which is why a straight push catches the rim."""
     holder_azimuths: tuple[float, float] = (120.0 * DEG, 240.0 * DEG)
     """Azimuths (vessel frame, from +x) of the two fixed holder grippers. They are
     120 deg apart; the long arc's midpoint, where PSM1 grasps, is at azimuth 0."""
@@ -78,6 +82,11 @@ class VesselSpec:
     def mid_radius(self) -> float:
         """Radius of the shell's mid-surface, where the flex vertices lie."""
         return 0.5 * self.inner_diameter + 0.5 * self.wall_thickness
+
+    @property
+    def rim_mid_radius(self) -> float:
+        """Mid-surface radius of the rim ring."""
+        return 0.5 * self.rim_inner_diameter + 0.5 * self.wall_thickness
 
 
 @dataclass(frozen=True)
@@ -127,6 +136,9 @@ class ArmSpec:
     """dvrk_python closes the jaw to -20 deg (squeezing)."""
     jaw_speed: float = 4.0
     """Jaw angular speed, rad/s."""
+    grip_force: float = 7.0
+    """Largest pull, N, the closed jaw's friction holds on a fully engaged rim
+    (a few newtons of clamping on rubber with friction near 1)."""
     max_tracking_error: float = 5.0 * MM
     """The setpoint is held within this distance of the measured tip, as the dVRK
     faults rather than winding up an unbounded tracking error."""
@@ -164,10 +176,11 @@ class NoiseSpec:
     edge errors, so 0.4 mm is a typical worst of the two."""
     depth_sigma_range_coeff: float = 1.0
     """Depth noise grows with the square of range: sigma(z) = depth_sigma * (z/0.5)^2 * coeff."""
-    calibration_sigma: float = 1.0 * MM
+    calibration_sigma: float = 0.6 * MM
     """Per-axis constant offset between where a cable-driven PSM thinks its tip is
     and where it is, after a typical calibration (Seita et al., ICRA 2018,
-    report several mm before and about 1 mm after calibration)."""
+    report several mm before and about 1 mm after calibration): 1 mm RMS in
+    3D is 0.6 mm per axis."""
     rim_radius_sigma: float = 0.04
     """Relative amplitude of low-order (2-4 lobes) irregularity of the rim radius."""
     rim_height_sigma: float = 0.4 * MM
@@ -199,6 +212,10 @@ class SceneSpec:
     """Tilt of the vessel about world x, radians (the paper: 0, 15, 30 deg)."""
     timestep: float = 0.004
     """Physics step, seconds."""
+    cone: str = "elliptic"
+    """Friction cone. Elliptic couples the tangential directions, so a shunt
+    that turns while it is pushed slides along its axis more easily - the
+    mechanism that makes the paper's screw motion work."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.vessel_angle <= 45.0 * DEG + 1e-9:

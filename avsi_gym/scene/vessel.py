@@ -97,7 +97,8 @@ def build_vessel_mesh(spec: VesselSpec, irregularity: RimIrregularity | None = N
     rings = []
     for k in range(spec.n_free_rings + 1):
         fade = k / spec.n_free_rings  # irregularity is a property of the cut rim
-        radius = spec.mid_radius * (1.0 + fade * d_radius)
+        nominal = spec.rim_mid_radius if k == spec.n_free_rings else spec.mid_radius
+        radius = nominal * (1.0 + fade * d_radius)
         z = -spec.free_length * (1.0 - fade) + fade * d_height
         rings.append(np.stack([radius * np.cos(azimuth), radius * np.sin(azimuth), z], axis=1))
     vertices = np.concatenate(rings, axis=0)
