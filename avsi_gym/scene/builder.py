@@ -28,6 +28,8 @@ from avsi_gym.scene.vessel import RimIrregularity, VesselMesh, build_vessel_mesh
 JAW_CENTRE_TO_TIPS = 3.0e-3
 """The tip frame sits at the jaw's grasp centre, this far above the finger tips."""
 FINGER_LENGTH = 8.0e-3
+CONTACT_SOLREF = "-2e7 -1e4"
+"""Direct (stiffness, damping) per unit mass for contacts, the grasp and the shunt weld."""
 GRASP_RINGS = 2
 """A grasp can clamp the rim ring and the ring below it."""
 
@@ -133,7 +135,7 @@ def _shunt_xml(spec: SceneSpec) -> str:
       <inertial pos="0 0 {centre_z:.9g}" mass="{m:.9g}" diaginertia="{i_trans:.6g} {i_trans:.6g} {i_axial:.6g}"/>
       <geom name="shunt_wall" type="cylinder" size="{ro:.9g} {0.5 * sh.length:.9g}" pos="0 0 {centre_z:.9g}"
             contype="2" conaffinity="1" condim="3" friction="{sh.friction:g} 0.005 0.0001"
-            solref="-1e8 -2e4" rgba="0.85 0.92 0.95 0.55" group="0"/>
+            rgba="0.85 0.92 0.95 0.55" group="0"/>
       <site name="shunt_leading_end" pos="0 0 {sh.grip_offset - sh.length:.9g}" size="0.0005" group="4"/>
       <site name="shunt_trailing_end" pos="0 0 {sh.grip_offset:.9g}" size="0.0005" group="4"/>
     </body>"""
@@ -206,7 +208,7 @@ def _vessel_bodies_xml(spec: SceneSpec, mesh: VesselMesh) -> tuple[str, str, lis
           vertex="{_fmt(local)}"
           element="{_fmt(mesh.triangles)}">
       <contact contype="2" conaffinity="2" condim="3" friction="{v.friction:g} 0.005 0.0001"
-               selfcollide="none" solref="-1e8 -2e4" solimp="0.95 0.99 0.0002"/>
+               selfcollide="none" solref="{CONTACT_SOLREF}" solimp="0.95 0.99 0.0002"/>
       <elasticity young="{v.young:g}" poisson="{v.poisson:g}" thickness="{v.elastic_thickness:g}"
                   damping="{v.damping:g}" elastic2d="both"/>
     </flex>
@@ -219,7 +221,9 @@ def _mount_cup_xml(spec: SceneSpec) -> str:
     v = spec.vessel
     n = 16
     r_in = 0.5 * v.inner_diameter
-    half_t = 0.0008
+    # Thick walls: a released shunt falls at up to ~0.5 m/s, 2 mm per 4 ms step,
+    # and must not tunnel through.
+    half_t = 0.003
     depth = v.lumen_depth - v.free_length
     z_mid = -v.free_length - 0.5 * depth
     half_w = (r_in + half_t) * math.tan(math.pi / n) + 0.0002
@@ -232,11 +236,11 @@ def _mount_cup_xml(spec: SceneSpec) -> str:
             f'euler="0 0 {a:.6g}" rgba="0.9 0.78 0.35 1" contype="1" conaffinity="1" group="2"/>'
         )
     boxes.append(
-        f'<geom type="cylinder" size="{r_in + 2 * half_t:.6g} 0.001" pos="0 0 {-v.lumen_depth - 0.001:.6g}" '
+        f'<geom type="cylinder" size="{r_in + 2 * half_t:.6g} {half_t:g}" pos="0 0 {-v.lumen_depth - half_t:.6g}" '
         f'rgba="0.9 0.78 0.35 1" contype="1" conaffinity="1" group="2"/>'
     )
     boxes.append(
-        f'<geom type="cylinder" size="0.02 0.004" pos="0 0 {-v.lumen_depth - 0.006:.6g}" '
+        f'<geom type="cylinder" size="0.02 0.004" pos="0 0 {-v.lumen_depth - 2 * half_t - 0.004:.6g}" '
         f'rgba="0.3 0.3 0.32 1" contype="0" conaffinity="0" group="1"/>'
     )
     return "\n      ".join(boxes)
@@ -255,12 +259,21 @@ def build_mjcf(spec: SceneSpec, irregularity: RimIrregularity | None = None) -> 
             if body.startswith("vv"):
                 grasp_eqs.append(
                     f'<connect name="grasp_{body}" body1="psm1_tool" body2="{body}" anchor="0 0 0" '
-                    f'active="false" solref="-1e8 -2e4"/>'
+                    f'active="false" solref="{CONTACT_SOLREF}"/>'
                 )
     xml = f"""<mujoco model="avsi">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{spec.timestep:g}" integrator="discrete" solver="Newton" iterations="30"
-          ls_iterations="12" cone="{spec.cone}"/>
+          ls_iterations="12" cone="{spec.cone}">
+    <flag multiccd="enable"/>
+  </option>
+  <default>
+    <!-- Direct stiffness (N/m per kg) for every contact: MuJoCo scales the default
+         time-constant form by the tiny masses of the vertices and the shunt, which let
+         the shunt sink 1.6 mm into a 1.5 mm wall. One value for all geoms, since
+         contacts mix the two geoms' solref and mixing the two forms is meaningless. -->
+    <geom solref="{CONTACT_SOLREF}"/>
+  </default>
   <statistic extent="0.2" center="{_fmt(spec.vessel.rim_centre)}"/>
   <visual>
     <global offwidth="1920" offheight="1200"/>
@@ -278,13 +291,13 @@ def build_mjcf(spec: SceneSpec, irregularity: RimIrregularity | None = None) -> 
     <geom name="table" type="plane" size="0.3 0.3 0.01" material="table" contype="1" conaffinity="1"/>
     <camera name="paper_cam" pos="{_fmt(cam_pos)}" xyaxes="{_fmt(cam_R[:, 0])} {_fmt(cam_R[:, 1])}" fovy="{cam.fovy:g}"/>
     {vessel_bodies}
-    {_arm_xml(spec.psm1, with_fingers_colliding=True)}
+    {_arm_xml(spec.psm1, with_fingers_colliding=False)}
     {_arm_xml(spec.psm2, with_fingers_colliding=False)}
     {_shunt_xml(spec)}
   </worldbody>
   {flex}
   <equality>
-    <weld name="psm2_holds_shunt" body1="psm2_tool" body2="shunt" solref="-1e8 -2e4"/>
+    <weld name="psm2_holds_shunt" body1="psm2_tool" body2="shunt" solref="{CONTACT_SOLREF}"/>
     {chr(10).join("    " + e for e in grasp_eqs)}
   </equality>
   <contact>
