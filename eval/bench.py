@@ -24,6 +24,7 @@ from typing import Any
 
 import gymnasium as gym
 
+from eval.table1 import cells_arg, positive_int
 from eval.trial import TABLE1_CELLS, Cell, make_env, make_policy, run_episode, trial_seed
 
 REQUIRED = {"cell": "dilation_screw/0deg/14mm", "real_time_factor_min": 3.0, "aim": 10.0}
@@ -40,23 +41,6 @@ class TimedReset(gym.Wrapper):
         out = self.env.reset(**kwargs)
         self.reset_wall_s = time.perf_counter() - start
         return out
-
-
-def parse_cells(spec: str) -> list[Cell]:
-    """Comma-separated cell keys or key prefixes (as ``avsi-eval table1 --cells``)."""
-    from eval.table1 import parse_cells as table1_parse_cells
-
-    try:
-        return table1_parse_cells(spec)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def bench_trial(cell: Cell, seed: int, policy: str = "scripted") -> dict[str, Any]:
@@ -162,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Run full scripted trials in this process and report how fast the sim runs.")
     sim.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     sim.add_argument("--trials", type=positive_int, default=3, help="trials per cell (default: 3)")
-    sim.add_argument("--cells", type=parse_cells, default=None,
+    sim.add_argument("--cells", type=cells_arg, default=None,
                      help=f"comma-separated cell keys or prefixes (default: {','.join(DEFAULT_CELLS)})")
     sim.add_argument("--seed", type=int, default=0, help="base seed, as 'avsi-eval table1 --seed' (default: 0)")
     return parser

@@ -364,14 +364,16 @@ def parse_cells(spec: str | None) -> list[Cell]:
     return [c for c in TABLE1_CELLS if c in chosen]
 
 
-def _cells_arg(spec: str) -> list[Cell]:
+def cells_arg(spec: str) -> list[Cell]:
+    """argparse type for ``--cells``."""
     try:
         return parse_cells(spec)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
+    """argparse type for counts."""
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
@@ -385,11 +387,11 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="cells: " + ", ".join(c.key for c in TABLE1_CELLS),
     )
-    parser.add_argument("--trials", type=_positive_int, default=20, help="trials per cell (default: 20, as the paper)")
+    parser.add_argument("--trials", type=positive_int, default=20, help="trials per cell (default: 20, as the paper)")
     parser.add_argument("--seed", type=int, default=0, help="base seed (default: 0)")
-    parser.add_argument("--workers", type=_positive_int, default=os.cpu_count() or 1,
+    parser.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1,
                         help="worker processes; 1 runs inline (default: cpu count)")  # fmt: skip
-    parser.add_argument("--cells", type=_cells_arg, default=list(TABLE1_CELLS),
+    parser.add_argument("--cells", type=cells_arg, default=list(TABLE1_CELLS),
                         help="comma-separated cell keys or prefixes, e.g. dilation_screw or "
                              "dilation_screw/30deg/14mm (default: all)")  # fmt: skip
     parser.add_argument("--policy", default="scripted", help="'scripted' or a path to a trained model")

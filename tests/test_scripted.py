@@ -6,21 +6,33 @@ import json
 
 import gymnasium as gym
 import numpy as np
+import pytest
 
 import avsi_gym  # noqa: F401
 from eval.trial import Cell, make_env, make_policy, run_episode, run_trial, trial_seed
 from policies.scripted import ScriptedConfig, ScriptedPolicy
 
 
-def test_scripted_full_task_succeeds_without_noise():
-    """With the error sources switched off, the paper's chamfer + screw insertion seats the 8 mm shunt."""
-    cell = Cell("dilation_screw", 0, 8)
+@pytest.mark.parametrize("od", [8, 14])
+def test_scripted_full_task_succeeds_without_noise(od):
+    """With the error sources switched off, the paper's chamfer + screw insertion seats both shunts."""
+    cell = Cell("dilation_screw", 0, od)
     env = make_env(cell, noise=False)
     info, steps = run_episode(env, make_policy("scripted", env, cell.experiment), seed=0)
     assert info["is_success"], info["events"]
     assert info["failure_mode"] is None
     assert 10.0 < info["trial_time_s"] < 20.0  # the paper's trials took 9-15 s
     assert 0.05 < info["peak_strain"] < 2.0  # dilation really stretches the wall
+
+
+def test_without_the_screw_the_large_shunt_catches_on_the_rim():
+    """The paper's "Dilation only" ablation: the tight 14 mm shunt, pushed straight, drags the
+    rim down with it instead of sliding in (failure S), even without any noise."""
+    cell = Cell("dilation_only", 0, 14)
+    env = make_env(cell, noise=False)
+    info, _ = run_episode(env, make_policy("scripted", env, cell.experiment), seed=0)
+    assert info["failure_mode"] == "S" and not info["is_success"]
+    assert info["outcome"]["enclosed_fraction"] < 1.0
 
 
 def test_scripted_no_dilation_small_shunt_succeeds_on_noisy_seeds():

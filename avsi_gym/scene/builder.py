@@ -6,14 +6,15 @@ where the time goes:
 =========  ========  ===========  ==========================================
 bit         contype   conaffinity  who
 =========  ========  ===========  ==========================================
-rigid (1)   1         1            floor, mount cup, PSM1's jaw fingers
+rigid (1)   1         1            floor, mount cup
 shunt       2         1            the shunt: touches rigid things and the flex
 flex        2         2            the vessel: touches only the shunt
 =========  ========  ===========  ==========================================
 
 A pair collides when ``contype_a & conaffinity_b`` or ``contype_b & conaffinity_a``.
 The vessel therefore never collides with itself, the holders, the mount or the
-arms: the arms act on it only through the grasp constraint.
+arms: the arms act on it only through the grasp constraint. The arms' geoms are
+visual only.
 """
 
 from __future__ import annotations
@@ -66,10 +67,10 @@ def camera_pose(spec: SceneSpec) -> tuple[np.ndarray, np.ndarray]:
     return target + cam.distance * back, np.stack([x_axis, y_axis, back], axis=1)
 
 
-def _arm_xml(arm: ArmSpec, with_fingers_colliding: bool) -> str:
+def _arm_xml(arm: ArmSpec) -> str:
     name = arm.name
     rgba = "0.75 0.75 0.78 1"
-    contact = 'contype="1" conaffinity="1"' if with_fingers_colliding else 'contype="0" conaffinity="0"'
+    contact = 'contype="0" conaffinity="0"'
     fingers = []
     for side, sign in (("a", 1.0), ("b", -1.0)):
         pivot_z = FINGER_LENGTH - JAW_CENTRE_TO_TIPS
@@ -264,11 +265,9 @@ def build_mjcf(spec: SceneSpec, irregularity: RimIrregularity | None = None) -> 
     xml = f"""<mujoco model="avsi">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{spec.timestep:g}" integrator="discrete" solver="Newton" iterations="30"
-          ls_iterations="12" cone="{spec.cone}">
-    <flag multiccd="enable"/>
-  </option>
+          ls_iterations="12" cone="{spec.cone}"/>
   <default>
-    <!-- Direct stiffness (N/m per kg) for every contact: MuJoCo scales the default
+    <!-- Direct stiffness (per unit mass) for every contact: MuJoCo scales the default
          time-constant form by the tiny masses of the vertices and the shunt, which let
          the shunt sink 1.6 mm into a 1.5 mm wall. One value for all geoms, since
          contacts mix the two geoms' solref and mixing the two forms is meaningless. -->
@@ -291,8 +290,8 @@ def build_mjcf(spec: SceneSpec, irregularity: RimIrregularity | None = None) -> 
     <geom name="table" type="plane" size="0.3 0.3 0.01" material="table" contype="1" conaffinity="1"/>
     <camera name="paper_cam" pos="{_fmt(cam_pos)}" xyaxes="{_fmt(cam_R[:, 0])} {_fmt(cam_R[:, 1])}" fovy="{cam.fovy:g}"/>
     {vessel_bodies}
-    {_arm_xml(spec.psm1, with_fingers_colliding=False)}
-    {_arm_xml(spec.psm2, with_fingers_colliding=False)}
+    {_arm_xml(spec.psm1)}
+    {_arm_xml(spec.psm2)}
     {_shunt_xml(spec)}
   </worldbody>
   {flex}
@@ -302,7 +301,6 @@ def build_mjcf(spec: SceneSpec, irregularity: RimIrregularity | None = None) -> 
   </equality>
   <contact>
     <exclude body1="psm2_tool" body2="shunt"/>
-    <exclude body1="psm1_finger_a" body2="psm1_finger_b"/>
   </contact>
   <actuator>
     {_arm_actuators(spec.psm1)}
