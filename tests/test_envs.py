@@ -220,3 +220,23 @@ def test_make_vec_and_subproc_vec_env():
     obs, rewards, dones, infos = sub.step(np.zeros((2, 7)))
     assert len(infos) == 2 and "is_success" in infos[0]
     sub.close()
+
+
+def test_camera_frames_deproject_onto_the_scene():
+    """Depth + intrinsics + extrinsics put vessel pixels where the vessel is."""
+    env = make("AVSI/ShuntInsertion-v0", width=160, height=100)
+    env.reset(seed=0)
+    frames = env.unwrapped.camera_frames()
+    assert frames.rgb.shape == (100, 160, 3) and frames.depth.shape == (100, 160)
+    from avsi_gym.camera import SHUNT, VESSEL
+
+    v, u = np.nonzero(frames.segmentation == VESSEL)
+    assert len(u) > 20, "the vessel must be visible from the paper's camera"
+    assert (frames.segmentation == SHUNT).any()
+    z = frames.depth[v, u]
+    p_cam = np.linalg.inv(frames.K) @ np.stack([u + 0.5, v + 0.5, np.ones_like(u, dtype=float)]) * z
+    p_world = (frames.T_world_cam[:3, :3] @ p_cam).T + frames.T_world_cam[:3, 3]
+    rim_centre = np.asarray(env.unwrapped.scene.vessel.rim_centre)
+    dist = np.linalg.norm(p_world - rim_centre, axis=1)
+    # Every vessel pixel lies on the tube: within its radius + height of the rim centre.
+    assert np.percentile(dist, 95) < 0.025

@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from avsi_gym.camera import CameraFrames, render_frames
 from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT, STAGES, matrix_to_quat, observation_bounds
 from avsi_gym.motion import (
     ARM_ACTION_DIM,
@@ -32,6 +33,7 @@ from avsi_gym.scene.vessel import RimIrregularity
 from avsi_gym.sim import AVSISim, SimUnstable
 
 ARMS = ("psm1", "psm2")
+CAMERA = "paper_cam"
 PERCEPTION_MODES = ("oracle",)
 DILATION_SUCCESS_FRACTION = 0.5
 """A dilation counts (no failure D) when the grasped rim point has moved out by
@@ -362,7 +364,7 @@ class AVSIEnv(gym.Env):
             gym.logger.warn("render() called without a render_mode; pass render_mode to gym.make")
             return None
         r = self._get_renderer()
-        r.update_scene(self.sim.data, camera="paper_cam")
+        r.update_scene(self.sim.data, camera=CAMERA)
         if self.render_mode == "rgb_array":
             return r.render()
         r.enable_depth_rendering()
@@ -370,8 +372,16 @@ class AVSIEnv(gym.Env):
         r.disable_depth_rendering()
         if self.render_mode == "depth_array":
             return depth
-        r.update_scene(self.sim.data, camera="paper_cam")
+        r.update_scene(self.sim.data, camera=CAMERA)
         return r.render(), depth
+
+    def camera_frames(self) -> CameraFrames:
+        """RGB, metric depth, segmentation, intrinsics and ``T_world_cam`` of the
+        paper's camera now, whatever the ``render_mode`` (the input of a perception
+        pipeline)."""
+        if self.sim is None:
+            raise RuntimeError("call reset() before camera_frames()")
+        return render_frames(self._get_renderer(), self.sim.model, self.sim.data, CAMERA)
 
     def _get_renderer(self) -> mujoco.Renderer:
         # Each episode compiles its own model (the rim's rest shape is random),

@@ -211,7 +211,7 @@ def _vessel_bodies_xml(spec: SceneSpec, mesh: VesselMesh) -> tuple[str, str, lis
       <contact contype="2" conaffinity="2" condim="3" friction="{v.friction:g} 0.005 0.0001"
                selfcollide="none" solref="{CONTACT_SOLREF}" solimp="0.95 0.99 0.0002"/>
       <elasticity young="{v.young:g}" poisson="{v.poisson:g}" thickness="{v.elastic_thickness:g}"
-                  damping="{v.damping:g}" elastic2d="both"/>
+                  damping="{v.damping:g}" elastic2d="{"both" if v.bending else "stretch"}"/>
     </flex>
   </deformable>"""
     return "\n    ".join(free_xml) + mount, flex, body_of
@@ -264,7 +264,7 @@ def build_mjcf(spec: SceneSpec, irregularity: RimIrregularity | None = None) -> 
                 )
     xml = f"""<mujoco model="avsi">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{spec.timestep:g}" integrator="discrete" solver="Newton" iterations="30"
+  <option timestep="{spec.timestep:g}" integrator="discrete" solver="{spec.solver}" iterations="30"
           ls_iterations="12" cone="{spec.cone}"/>
   <default>
     <!-- Direct stiffness (per unit mass) for every contact: MuJoCo scales the default

@@ -1,0 +1,76 @@
+"""The paper's RGBD camera: RGB, metric depth, segmentation, intrinsics, extrinsics.
+
+Frames follow the OpenCV pinhole convention (x right, y down, z forward), so a
+pixel ``(u, v)`` with depth ``z`` deprojects to ``p_cam = z * K^-1 [u, v, 1]``
+and ``p_world = T_world_cam @ [p_cam, 1]``. MuJoCo's cameras look along their
+-z axis with y up; :func:`camera_extrinsics` converts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+BACKGROUND, VESSEL, SHUNT, INSTRUMENT, MOUNT = 0, 1, 2, 3, 4
+LABELS = {BACKGROUND: "background", VESSEL: "vessel", SHUNT: "shunt", INSTRUMENT: "instrument", MOUNT: "mount"}
+_MUJOCO_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
+
+
+@dataclass(frozen=True)
+class CameraFrames:
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth: np.ndarray  # (H, W) float32, metres along the optical axis
+    segmentation: np.ndarray  # (H, W) uint8, values in LABELS
+    K: np.ndarray  # (3, 3) intrinsics, pixels
+    T_world_cam: np.ndarray  # (4, 4) camera pose, OpenCV axes
+
+
+def camera_intrinsics(model: mujoco.MjModel, camera: str, width: int, height: int) -> np.ndarray:
+    """Pinhole K of a MuJoCo camera rendered at ``width`` x ``height`` (square pixels)."""
+    fovy = np.deg2rad(model.camera(camera).fovy[0])
+    f = 0.5 * height / np.tan(0.5 * fovy)
+    return np.array([[f, 0.0, 0.5 * width], [0.0, f, 0.5 * height], [0.0, 0.0, 1.0]])
+
+
+def camera_extrinsics(data: mujoco.MjData, camera: str) -> np.ndarray:
+    """``T_world_cam`` with OpenCV axes."""
+    cam = data.camera(camera)
+    T = np.eye(4)
+    T[:3, :3] = cam.xmat.reshape(3, 3) @ _MUJOCO_TO_OPENCV
+    T[:3, 3] = cam.xpos
+    return T
+
+
+def _label_table(model: mujoco.MjModel) -> np.ndarray:
+    """Label of every geom, by the body it belongs to."""
+    labels = np.full(model.ngeom, BACKGROUND, dtype=np.uint8)
+    for g in range(model.ngeom):
+        body = model.body(model.geom_bodyid[g]).name
+        if body == "shunt":
+            labels[g] = SHUNT
+        elif body.startswith(("psm1", "psm2", "holder")):
+            labels[g] = INSTRUMENT
+        elif body == "vessel_mount":
+            labels[g] = MOUNT
+    return labels
+
+
+def render_frames(renderer: mujoco.Renderer, model: mujoco.MjModel, data: mujoco.MjData, camera: str) -> CameraFrames:
+    """One RGB, depth and segmentation capture of ``camera``."""
+    renderer.update_scene(data, camera=camera)
+    rgb = renderer.render().copy()
+    renderer.enable_depth_rendering()
+    depth = renderer.render().astype(np.float32)
+    renderer.disable_depth_rendering()
+    renderer.enable_segmentation_rendering()
+    seg = renderer.render()
+    renderer.disable_segmentation_rendering()
+    obj_id, obj_type = seg[..., 0], seg[..., 1]
+    labels = np.zeros(obj_id.shape, dtype=np.uint8)
+    is_geom = (obj_type == mujoco.mjtObj.mjOBJ_GEOM) & (obj_id >= 0)
+    labels[is_geom] = _label_table(model)[obj_id[is_geom]]
+    labels[obj_type == mujoco.mjtObj.mjOBJ_FLEX] = VESSEL
+    h, w = depth.shape
+    return CameraFrames(rgb, depth, labels, camera_intrinsics(model, camera, w, h), camera_extrinsics(data, camera))
