@@ -11,6 +11,7 @@ import pytest
 
 import avsi_gym
 from avsi_gym.envs.observation import OBS_DIM, ObsView
+from avsi_gym.scene.spec import VesselSpec
 
 ENV_IDS = avsi_gym.ENV_IDS
 SMALL = {"width": 96, "height": 64}
@@ -112,8 +113,9 @@ def test_observation_layout_is_what_the_docstring_says():
     v = ObsView(obs)
     assert v.stage_name == "dilation" and info["stage"] == "dilation"
     assert np.isclose(np.linalg.norm(v.rim_normal), 1.0)
-    # Noise off: the fitted circle is the rim's mid-surface circle, 8.25 mm.
-    assert abs(float(v.rim_radius[0]) - 8.25e-3) < 0.1e-3
+    # Noise off: the fitted circle is the rim bead's mid-surface circle (7.85 mm; the
+    # polygon's chords pull the fit about 0.04 mm inside it).
+    assert abs(float(v.rim_radius[0]) - VesselSpec().rim_mid_radius) < 0.1e-3
     assert float(v.shunt_od[0]) == pytest.approx(8e-3)
     # The grasp point lies opposite the two fixed points.
     mid = v.fixed_points.mean(axis=0) - v.rim_centre
