@@ -18,7 +18,14 @@ from gymnasium.envs.registration import register  # noqa: E402
 __version__ = "0.1.0"
 
 ENV_IDS = ("AVSI/Dilation-v0", "AVSI/Insertion-v0", "AVSI/ShuntInsertion-v0")
+RESIDUAL_ENV_IDS = ("AVSI/DilationResidual-v0", "AVSI/InsertionResidual-v0", "AVSI/ShuntInsertionResidual-v0")
 
 register(id="AVSI/Dilation-v0", entry_point="avsi_gym.envs.dilation:DilationEnv")
 register(id="AVSI/Insertion-v0", entry_point="avsi_gym.envs.insertion:InsertionEnv")
 register(id="AVSI/ShuntInsertion-v0", entry_point="avsi_gym.envs.shunt_insertion:ShuntInsertionEnv")
+
+# Residual RL on the scripted controller (policies/residual.py): string entry points,
+# resolved only when made, so this package never imports policies/.
+register(id="AVSI/DilationResidual-v0", entry_point="policies.residual:make_residual_env", kwargs={"base_id": "AVSI/Dilation-v0"})
+register(id="AVSI/InsertionResidual-v0", entry_point="policies.residual:make_residual_env", kwargs={"base_id": "AVSI/Insertion-v0"})
+register(id="AVSI/ShuntInsertionResidual-v0", entry_point="policies.residual:make_residual_env", kwargs={"base_id": "AVSI/ShuntInsertion-v0"})

@@ -31,7 +31,9 @@ def camera_intrinsics(model: mujoco.MjModel, camera: str, width: int, height: in
     """Pinhole K of a MuJoCo camera rendered at ``width`` x ``height`` (square pixels)."""
     fovy = np.deg2rad(model.camera(camera).fovy[0])
     f = 0.5 * height / np.tan(0.5 * fovy)
-    return np.array([[f, 0.0, 0.5 * width], [0.0, f, 0.5 * height], [0.0, 0.0, 1.0]])
+    # OpenCV puts pixel (u, v)'s centre at integer coordinates, MuJoCo's image edge
+    # at 0: the optical axis passes through ((W - 1) / 2, (H - 1) / 2).
+    return np.array([[f, 0.0, 0.5 * (width - 1)], [0.0, f, 0.5 * (height - 1)], [0.0, 0.0, 1.0]])
 
 
 def camera_extrinsics(data: mujoco.MjData, camera: str) -> np.ndarray:

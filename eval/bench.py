@@ -1,4 +1,4 @@
-"""Speed benchmarks of avsi-gym: ``avsi-bench sim``.
+"""Speed benchmarks of avsi-gym: ``avsi-bench sim`` and ``avsi-bench perception``.
 
 ``sim`` runs full scripted trials in this process, one after another, and measures
 how fast the simulation runs: the real-time factor (simulated seconds of the trial
@@ -8,7 +8,13 @@ compilation and the settle) is timed separately as ``reset_wall_s`` and is not p
 of the episode wall time. Trial seeds are those of ``avsi-eval table1 --seed S``.
 
 The issue's requirement: on ``dilation_screw/0deg/14mm`` the median real-time
-factor is at least 3 (aim: 10).
+factor is at least 3 (aim: 10). ``sim`` uses oracle perception, so it measures
+the physics alone.
+
+``perception`` times the rim pipeline per frame on one CPU thread: segmentation
+(the network, with its pre/post-processing), deprojection and RANSAC + least
+squares, separately and end to end, on perception frames of held-out scenes
+(rendering them is timed apart and not counted). Aim: <= 50 ms end to end.
 """
 
 from __future__ import annotations
@@ -24,7 +30,8 @@ from typing import Any
 
 import gymnasium as gym
 
-from eval.table1 import cells_arg, positive_int
+from avsi_gym.cli import positive_int
+from eval.table1 import cells_arg
 from eval.trial import TABLE1_CELLS, Cell, make_env, make_policy, run_episode, trial_seed
 
 REQUIRED = {"cell": "dilation_screw/0deg/14mm", "real_time_factor_min": 3.0, "aim": 10.0}
@@ -45,7 +52,7 @@ class TimedReset(gym.Wrapper):
 
 def bench_trial(cell: Cell, seed: int, policy: str = "scripted") -> dict[str, Any]:
     """One full trial of ``cell``; its timings and contact statistics."""
-    env = TimedReset(make_env(cell))
+    env = TimedReset(make_env(cell, perception="oracle"))
     contacts: list[int] = []
     try:
         agent = make_policy(policy, env, cell.experiment)
@@ -139,6 +146,64 @@ def format_table(report: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
+PERCEPTION_AIM_MS = 50.0
+
+
+def run_perception(model: str, frames: int, seed: int) -> dict[str, Any]:
+    import numpy as np
+    import torch
+
+    from avsi_gym.perception.pipeline import RimPerception
+    from avsi_gym.perception.render import PAINTED_RIM_THICKNESS
+    from avsi_gym.perception.segmenter import load_segmenter
+
+    torch.set_num_threads(1)
+    pipeline = RimPerception(load_segmenter(model), rim_thickness=PAINTED_RIM_THICKNESS)
+    env = make_env(Cell("dilation_screw", 0.0, 14.0), perception="oracle")
+    timings: dict[str, list[float]] = {"render": [], "segmentation": [], "deprojection": [], "ransac": [], "total": []}
+    found = 0
+    try:
+        for i in range(frames + 1):  # frame 0 warms up the renderer and the network
+            env.reset(seed=seed + i)
+            base = env.unwrapped
+            start = time.perf_counter()
+            frame = base.perception_frame()
+            render_s = time.perf_counter() - start
+            result = pipeline.run(frame, base.sim.holder_points(), np.random.default_rng(i))
+            if i == 0:
+                continue
+            found += result.estimate.found
+            timings["render"].append(render_s)
+            for key in ("segmentation", "deprojection", "ransac", "total"):
+                timings[key].append(result.timings_s[key])
+        height, width = frame.shape
+    finally:
+        env.close()
+    return {
+        "benchmark": "perception",
+        "model": model,
+        "frames": frames,
+        "resolution": f"{width}x{height}",
+        "threads": torch.get_num_threads(),
+        "median_ms": {k: 1e3 * statistics.median(v) for k, v in timings.items()},
+        "p90_ms": {k: 1e3 * float(np.percentile(v, 90)) for k, v in timings.items()},
+        "aim_total_ms": PERCEPTION_AIM_MS,
+        "meets_aim": 1e3 * statistics.median(timings["total"]) <= PERCEPTION_AIM_MS,
+        "rim_found": found,
+        "note": "render is the simulator's capture, not part of the pipeline's total",
+        "machine": machine_info(),
+    }
+
+
+def format_perception(report: dict[str, Any]) -> str:
+    rows = [f"rim pipeline, {report['resolution']}, {report['threads']} thread, {report['frames']} frames, model {report['model']}"]
+    for key, ms in report["median_ms"].items():
+        rows.append(f"  {key:<13} median {ms:7.1f} ms   p90 {report['p90_ms'][key]:7.1f} ms")
+    verdict = "met" if report["meets_aim"] else "NOT met"
+    rows.append(f"aim: total <= {report['aim_total_ms']:g} ms: {verdict}; rim found in {report['rim_found']}/{report['frames']}")
+    return "\n".join(rows)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="avsi-bench", description="Speed benchmarks of avsi-gym.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="command")
@@ -149,6 +214,12 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--cells", type=cells_arg, default=None,
                      help=f"comma-separated cell keys or prefixes (default: {','.join(DEFAULT_CELLS)})")
     sim.add_argument("--seed", type=int, default=0, help="base seed, as 'avsi-eval table1 --seed' (default: 0)")
+    per = sub.add_parser("perception", help="per-frame latency of the rim pipeline, one thread",
+                         description="Time segmentation, deprojection and RANSAC per frame on one CPU thread.")
+    per.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    per.add_argument("--frames", type=positive_int, default=20, help="frames to time (default: 20)")
+    per.add_argument("--model", default="unet", help="unet, unet-gray or a model file (default: unet)")
+    per.add_argument("--seed", type=int, default=0, help="seed of the first scene (default: 0)")
     return parser
 
 
@@ -159,6 +230,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         cells = args.cells or [by_key[k] for k in DEFAULT_CELLS]
         report = run_sim(cells, args.trials, args.seed)
         print(json.dumps(report, indent=2) if args.json else format_table(report))
+    elif args.command == "perception":
+        report = run_perception(args.model, args.frames, args.seed)
+        print(json.dumps(report, indent=2) if args.json else format_perception(report))
     return 0
 
 

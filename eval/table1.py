@@ -26,6 +26,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from avsi_gym.cli import positive_int
 from eval.paper import EXPERIMENT_LABELS, PAPER_TABLE1
 from eval.trial import TABLE1_CELLS, Cell, TrialResult, trial_seed
 
@@ -86,6 +87,9 @@ def summarize(cell: Cell, results: list[TrialResult]) -> dict[str, Any]:
         "mean_peak_strain": _mean(strains),
         "max_peak_strain": _max(strains),
         "seeds": [r.seed for r in results],
+        # Per trial, in seed order: "ok", "D" or "S" (compare two runs trial by trial).
+        "outcomes": [r.failure_mode or ("ok" if r.is_success else "?") for r in results],
+        "rim_not_found": sum(1 for r in results if not r.rim_found),
         "paper": copy.deepcopy(PAPER_TABLE1.get(cell.key)),
     }
 
@@ -372,12 +376,6 @@ def cells_arg(spec: str) -> list[Cell]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def positive_int(text: str) -> int:
-    """argparse type for counts."""
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -395,7 +393,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="comma-separated cell keys or prefixes, e.g. dilation_screw or "
                              "dilation_screw/30deg/14mm (default: all)")  # fmt: skip
     parser.add_argument("--policy", default="scripted", help="'scripted' or a path to a trained model")
-    parser.add_argument("--perception", default="oracle", help="perception mode (default: oracle)")
+    parser.add_argument("--perception", default="unet", choices=("unet", "unet-gray", "oracle"),
+                        help="how the rim is perceived (default: unet, the paper's pipeline)")  # fmt: skip
     parser.add_argument("--out", type=Path, default=Path("results"), help="output folder (default: results/)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser

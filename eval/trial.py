@@ -57,22 +57,27 @@ class TrialResult:
     sim_unstable: bool
     steps: int
     wall_time_s: float
+    rim_found: bool = True  # perception found the rim at the start of the trial
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 def make_policy(policy: str, env, experiment: str):
-    """The scripted baseline (with the cell's ablation) or a trained model file."""
-    from policies.scripted import ScriptedConfig, ScriptedPolicy
+    """The scripted baseline, or a trained residual model (a ``.zip`` path or a shipped
+    name, see ``policies.loading``) on top of it, with the cell's ablation either way.
 
-    if policy == "scripted":
-        config = ScriptedConfig(dilate=experiment != "no_dilation", screw=experiment == "dilation_screw")
-        return ScriptedPolicy.for_env(env, config)
-    raise ValueError(f"unknown policy {policy!r}: only 'scripted' is available in this release")
+    Both take the plain env's observations and return its actions, so the trial
+    runs the same env whatever the policy.
+    """
+    from policies.loading import load_policy
+    from policies.scripted import ScriptedConfig
+
+    config = ScriptedConfig(dilate=experiment != "no_dilation", screw=experiment == "dilation_screw")
+    return load_policy(policy, env, config)
 
 
-def make_env(cell: Cell, perception: str = "oracle", render_mode: str | None = None, **kwargs):
+def make_env(cell: Cell, perception: str = "unet", render_mode: str | None = None, **kwargs):
     import gymnasium as gym
 
     import avsi_gym  # noqa: F401  (registers the envs)
@@ -103,7 +108,7 @@ def run_episode(env, policy, seed: int, on_step=None) -> tuple[dict, int]:
             return info, steps
 
 
-def run_trial(cell: Cell, seed: int, policy: str = "scripted", perception: str = "oracle") -> TrialResult:
+def run_trial(cell: Cell, seed: int, policy: str = "scripted", perception: str = "unet") -> TrialResult:
     """One seeded Table I trial of ``cell``."""
     import time
 
@@ -127,4 +132,5 @@ def run_trial(cell: Cell, seed: int, policy: str = "scripted", perception: str =
         sim_unstable=bool(info["sim_unstable"]),
         steps=steps,
         wall_time_s=wall,
+        rim_found=bool(info.get("perception", {}).get("rim_found", True)),
     )

@@ -91,6 +91,8 @@ class ScriptedPolicy:
     # ------------------------------------------------------------------- plan
     def plan(self, obs: np.ndarray) -> PhaseSequencer:
         view = ObsView(np.asarray(obs, dtype=float))
+        if float(view.rim_found[0]) < 0.5:
+            return PhaseSequencer([self._abort_phase()])
         phases: list[Phase] = []
         dilated_already = view.stage_name == "insertion"  # Insertion-v0 dilates during reset
         if self.config.dilate and not dilated_already:
@@ -99,6 +101,14 @@ class ScriptedPolicy:
         if "psm2" in self.arms:
             phases += self._insertion_phases(view, dilating=self.config.dilate)
         return PhaseSequencer(phases)
+
+    def _abort_phase(self) -> Phase:
+        """No rim seen: grasp nothing, put the shunt down where it is (the env judges it a D)."""
+        return Phase(
+            "abort: rim not found",
+            **{n: Waypoint(jaw=self.arm_specs[n].jaw_open) for n in ("psm1", "psm2")},
+            dwell=0.2,
+        )
 
     @staticmethod
     def _grasp_frame(view: ObsView) -> np.ndarray:

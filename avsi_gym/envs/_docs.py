@@ -23,7 +23,7 @@ OBSERVATION_TABLE = """
 | 7-9   | grasp point `g`                 | m    | world  | grasp plan: on the circle, equidistant from the fixed points, long arc |
 | 10-12 | fixed (holder) point 1          | m    | world  | perception |
 | 13-15 | fixed (holder) point 2          | m    | world  | perception |
-| 16    | rim found                       | 0/1  | -      | perception |
+| 16    | rim found                       | 0/1  | -      | perception (0: elements 0-9 are zeros; the episode is a failure D) |
 | 17-19 | PSM1 tip position               | m    | world  | arm kinematics (includes calibration error) |
 | 20-23 | PSM1 tip orientation quaternion | -    | world  | (w, x, y, z), w >= 0 |
 | 24    | PSM1 jaw angle                  | rad  | -      | measured |
@@ -44,6 +44,7 @@ INFO_TABLE = """
 | `stage`        | `"dilation"`, `"insertion"` or `"release"` |
 | `peak_strain`  | largest engineering strain of any vessel wall edge so far |
 | `sim_unstable` | the physics diverged; the episode was truncated |
+| `perception`   | how the rim was estimated: mode, rim found, rim points, RANSAC inliers, reason when not found |
 | `rim_grasped`, `shunt_held`, `dilation_pull_m`, `contacts`, `events`, `outcome` | diagnostics |
 """
 
@@ -52,7 +53,7 @@ CONSTRUCTOR_TABLE = """
 |--------------------|------------|---------|
 | `shunt_od_mm`      | 14.0       | shunt outer diameter, 4-15 mm (paper: 8, 14) |
 | `vessel_angle_deg` | 0.0        | vessel tilt about world x, 0-45 deg (paper: 0, 15, 30) |
-| `perception`       | `"oracle"` | `"oracle"`: the true rim seen through the documented depth noise |
+| `perception`       | `"unet"`   | the paper's pipeline on the rendered RGBD frame (segmentation, deprojection, RANSAC): `"unet"` (RGB weights), `"unet-gray"` (grayscale twin); `"oracle"`: the true rim seen through the depth noise |
 | `randomize`        | False      | domain randomisation: angle U(0, 30) deg, OD U(8, 14) mm, latex stiffness x U(0.8, 1.25), friction x U(0.8, 1.2) |
 | `noise`            | True       | the paper's error sources: depth noise, arm calibration, rim irregularity, holder jitter |
 | `render_mode`      | None       | `"rgb_array"`, `"depth_array"` (metres) or `"rgbd_tuple"` from the paper's camera |

@@ -6,6 +6,7 @@ episode starts and when it ends; see their modules for the full docstrings.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, replace
 from typing import Any
 
@@ -26,7 +27,9 @@ from avsi_gym.motion import (
     jaw_to_action,
 )
 from avsi_gym.outcome import shunt_enclosure
-from avsi_gym.perception.oracle import OraclePerception, RimEstimate
+from avsi_gym.perception.frames import RGBDFrame
+from avsi_gym.perception.oracle import OraclePerception, RimEstimate, observe_points
+from avsi_gym.perception.render import PAINTED_RIM_THICKNESS, ROI_CAMERA, capture, structured_light_depth
 from avsi_gym.scene.builder import camera_pose, vessel_frame
 from avsi_gym.scene.spec import DEG, MM, NoiseSpec, SceneSpec
 from avsi_gym.scene.vessel import RimIrregularity
@@ -34,7 +37,12 @@ from avsi_gym.sim import AVSISim, SimUnstable
 
 ARMS = ("psm1", "psm2")
 CAMERA = "paper_cam"
-PERCEPTION_MODES = ("oracle",)
+PERCEPTION_MODES = ("unet", "unet-gray", "oracle")
+"""``unet``: the paper's pipeline on the rendered RGBD frame with the shipped RGB
+weights; ``unet-gray``: the grayscale twin; ``oracle``: the true rim seen through
+the depth noise (no segmentation)."""
+RGB_SENSOR_SIGMA = 2.0
+"""Camera sensor noise on perception images, 8-bit levels."""
 DILATION_SUCCESS_FRACTION = 0.5
 """A dilation counts (no failure D) when the grasped rim point has moved out by
 at least this fraction of the paper's 2/3-diameter pull and was still held
@@ -58,7 +66,7 @@ class AVSIEnv(gym.Env):
         self,
         shunt_od_mm: float = 14.0,
         vessel_angle_deg: float = 0.0,
-        perception: str = "oracle",
+        perception: str = "unet",
         randomize: bool = False,
         noise: bool = True,
         render_mode: str | None = None,
@@ -83,6 +91,8 @@ class AVSIEnv(gym.Env):
         )  # validates the ranges
         self.noise = NoiseSpec() if noise else NoiseSpec().disabled()
         self.perception_mode = perception
+        self._pipeline = None if perception == "oracle" else _rim_pipeline(perception)
+        self.perception_info: dict[str, Any] = {}
         self.randomize = bool(randomize)
         self.render_mode = render_mode
         self.control_dt = float(control_dt)
@@ -97,7 +107,7 @@ class AVSIEnv(gym.Env):
         low, high = observation_bounds()
         self.observation_space = spaces.Box(low, high, dtype=np.float64)
         self.sim: AVSISim | None = None
-        self._renderer: mujoco.Renderer | None = None
+        self._renderers: dict[str, mujoco.Renderer] = {}
         self._renderer_model: mujoco.MjModel | None = None
 
     # ------------------------------------------------------------------ reset
@@ -131,9 +141,7 @@ class AVSIEnv(gym.Env):
         errors = self._sample_errors(rng)
         self.sim = AVSISim(self.scene, **errors)
         self._settle(SETTLE_S)
-        cam_pos, _ = camera_pose(self.scene)
-        self.perception = OraclePerception(self.noise, cam_pos)
-        self.estimate: RimEstimate = self.perception.estimate(self.sim.rim_points(), self.sim.holder_points(), rng)
+        self.estimate: RimEstimate = self._perceive(rng)
         self.t_start = self.sim.time
         self.stage = "insertion" if self.task == "insertion" else "dilation"
         self.done = False
@@ -145,6 +153,44 @@ class AVSIEnv(gym.Env):
             self._run_scripted_dilation()
         self._last_obs = self._get_obs()
         return self._last_obs, self._get_info()
+
+    def _perceive(self, rng: np.random.Generator) -> RimEstimate:
+        """The rim state estimation of the paper, once at the start of the episode."""
+        cam_pos, _ = camera_pose(self.scene)
+        if self._pipeline is None:
+            self.perception_info = {"mode": "oracle"}
+            return OraclePerception(self.noise, cam_pos).estimate(self.sim.rim_points(), self.sim.holder_points(), rng)
+        # The holders are fixed: their positions come from the bench calibration,
+        # measured once through the same camera (hence the depth noise).
+        fixed = observe_points(self.sim.holder_points(), cam_pos, self.noise, rng)
+        result = self._pipeline.run(self.perception_frame(rng), fixed, rng)
+        self.perception_info = {
+            "mode": self.perception_mode,
+            "rim_found": result.estimate.found,
+            "rim_points": result.n_points,
+            "rim_inliers": result.n_inliers,
+            "reason": result.reason,
+        }
+        return result.estimate
+
+    def perception_frame(self, rng: np.random.Generator | None = None) -> RGBDFrame:
+        """What the paper's camera sees of the region around the vessel: RGB with
+        sensor noise, structured-light depth (metres, 0 = missing), K, T_world_cam.
+
+        The rim carries its painted band (see ``avsi_gym.perception.render``);
+        noise is drawn from ``rng`` (default: the env's generator) unless noise is off.
+        """
+        if self.sim is None:
+            raise RuntimeError("call reset() before perception_frame()")
+        rng = self.np_random if rng is None else rng
+        cam = self.scene.camera
+        renderer = self._get_renderer(ROI_CAMERA, cam.roi_px, cam.roi_px)
+        cap = capture(renderer, self.sim.model, self.sim.data, self.sim.rim_points(), with_ground_truth=False)
+        rgb, depth = cap.rgb, cap.depth
+        if self.noise.enabled:
+            rgb = np.clip(rgb + rng.normal(scale=RGB_SENSOR_SIGMA, size=rgb.shape), 0, 255).astype(np.uint8)
+            depth = structured_light_depth(depth, rng, self.noise.depth_sigma)
+        return RGBDFrame(rgb, depth, cap.K, cap.T_world_cam)
 
     def _settle(self, seconds: float) -> None:
         for _ in range(int(round(seconds / self.control_dt))):
@@ -246,6 +292,8 @@ class AVSIEnv(gym.Env):
     def _failure_mode(self, enclosed: bool) -> str | None:
         ev = self.sim.events
         attempted = ev.psm1_closed_count > 0
+        if not self.estimate.found and self.task != "insertion":
+            return "D"  # the rim was not perceived: nothing to grasp
         if self.task == "dilation":
             return None if self._dilation_achieved() and self.sim.psm1_holding else "D"
         if attempted and not (self._dilation_achieved() and self.rim_held_at_release is not False):
@@ -352,6 +400,7 @@ class AVSIEnv(gym.Env):
             "contacts": sim.contact_count(),
             "events": list(sim.events.history),
             "outcome": dict(self.outcome),
+            "perception": dict(self.perception_info),
         }
 
     def scene_config(self) -> dict[str, Any]:
@@ -377,32 +426,47 @@ class AVSIEnv(gym.Env):
 
     def camera_frames(self) -> CameraFrames:
         """RGB, metric depth, segmentation, intrinsics and ``T_world_cam`` of the
-        paper's camera now, whatever the ``render_mode`` (the input of a perception
-        pipeline)."""
+        paper's camera now (the whole view), whatever the ``render_mode``."""
         if self.sim is None:
             raise RuntimeError("call reset() before camera_frames()")
         return render_frames(self._get_renderer(), self.sim.model, self.sim.data, CAMERA)
 
-    def _get_renderer(self) -> mujoco.Renderer:
+    def _get_renderer(self, camera: str = CAMERA, height: int | None = None, width: int | None = None) -> mujoco.Renderer:
+        """One renderer per camera, remade when the episode's model changes."""
         # Each episode compiles its own model (the rim's rest shape is random),
-        # so the renderer follows the model it was made for.
-        if self._renderer is None or self._renderer_model is not self.sim.model:
-            if self._renderer is not None:
-                self._renderer.close()
-            cam = self.scene.camera
-            self._renderer = mujoco.Renderer(self.sim.model, cam.height, cam.width)
+        # so the renderers follow the model they were made for.
+        if self._renderer_model is not self.sim.model:
+            self.close()
             self._renderer_model = self.sim.model
-        return self._renderer
+        if camera not in self._renderers:
+            cam = self.scene.camera
+            self._renderers[camera] = mujoco.Renderer(self.sim.model, height or cam.height, width or cam.width)
+        return self._renderers[camera]
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-            self._renderer_model = None
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers = {}
+        self._renderer_model = None
 
     def __getstate__(self):
         state = self.__dict__.copy()
-        state["_renderer"] = None
+        state["_renderers"] = {}
         state["_renderer_model"] = None
+        state["_pipeline"] = None  # the network is reloaded from its file, not pickled
         return state
 
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        if self.perception_mode != "oracle":
+            self._pipeline = _rim_pipeline(self.perception_mode)
+
+
+@functools.lru_cache(maxsize=4)
+def _rim_pipeline(mode: str):
+    """The learned pipeline for a perception mode, loaded once per process."""
+    # Imported here: torch is needed only when a network perceives.
+    from avsi_gym.perception.pipeline import RimPerception
+    from avsi_gym.perception.segmenter import load_segmenter
+
+    return RimPerception(load_segmenter(mode), rim_thickness=PAINTED_RIM_THICKNESS)

@@ -27,7 +27,8 @@ class ShuntInsertionEnv(AVSIEnv):
 
     A trial in which PSM1 closed its jaw but did not hold a dilated rim
     (pull below half of 2/3 of the diameter, or lost before the shunt was
-    released) fails as `"D"`; otherwise a shunt not enclosed fails as `"S"`.
+    released) fails as `"D"`, as does a trial whose rim perception did not find;
+    otherwise a shunt not enclosed fails as `"S"`.
 
     ## Info
     {_docs.INFO_TABLE}

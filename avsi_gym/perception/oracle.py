@@ -35,6 +35,17 @@ def depth_sigma(noise: NoiseSpec, range_m: np.ndarray) -> np.ndarray:
     return noise.depth_sigma * noise.depth_sigma_range_coeff * (range_m / 0.5) ** 2
 
 
+def observe_points(points: np.ndarray, p_world_cam: np.ndarray, noise: NoiseSpec, rng: np.random.Generator) -> np.ndarray:
+    """World points as the camera measures them: each moved along its ray by depth noise."""
+    points = np.asarray(points, dtype=float)
+    if not noise.enabled:
+        return points
+    rays = points - p_world_cam
+    ranges = np.linalg.norm(rays, axis=1)
+    offsets = rng.normal(size=len(points)) * depth_sigma(noise, ranges)
+    return points + rays / ranges[:, None] * offsets[:, None]
+
+
 class OraclePerception:
     """Circle fit to the true rim, every point perturbed along its camera ray."""
 
@@ -43,12 +54,7 @@ class OraclePerception:
         self.p_world_cam = np.asarray(p_world_cam, dtype=float)
 
     def _observe(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        if not self.noise.enabled:
-            return points
-        rays = points - self.p_world_cam
-        ranges = np.linalg.norm(rays, axis=1)
-        offsets = rng.normal(size=len(points)) * depth_sigma(self.noise, ranges)
-        return points + rays / ranges[:, None] * offsets[:, None]
+        return observe_points(points, self.p_world_cam, self.noise, rng)
 
     def estimate(self, rim_ring: np.ndarray, holder_points: np.ndarray, rng: np.random.Generator) -> RimEstimate:
         """Estimate the rim from the rim ring's vertices (closed loop, (n, 3))."""

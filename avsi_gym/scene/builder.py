@@ -289,6 +289,7 @@ def build_mjcf(spec: SceneSpec, irregularity: RimIrregularity | None = None) -> 
     <light name="fill" pos="0.3 0.2 0.5" dir="-0.5 -0.3 -1" diffuse="0.35 0.35 0.35" castshadow="false"/>
     <geom name="table" type="plane" size="0.3 0.3 0.01" material="table" contype="1" conaffinity="1"/>
     <camera name="paper_cam" pos="{_fmt(cam_pos)}" xyaxes="{_fmt(cam_R[:, 0])} {_fmt(cam_R[:, 1])}" fovy="{cam.fovy:g}"/>
+    <camera name="rim_cam" pos="{_fmt(cam_pos)}" xyaxes="{_fmt(cam_R[:, 0])} {_fmt(cam_R[:, 1])}" fovy="{cam.roi_fovy_deg:.6g}"/>
     {vessel_bodies}
     {_arm_xml(spec.psm1)}
     {_arm_xml(spec.psm2)}

@@ -165,6 +165,18 @@ class CameraSpec:
     width: int = 320
     height: int = 200
     """The default 320x200 keeps the paper's 16:10 aspect at 1/6 of its size."""
+    roi_size: float = 40.0 * MM
+    """Side of the square region of interest around the vessel that perception
+    segments, at the rim's distance: the rim (16 mm) with room for a 30 deg tilt
+    and a misplaced camera."""
+    roi_px: int = 256
+    """Pixels per side of the region of interest: 6.4 px/mm, the density of the
+    paper's 1920x1200 camera at 0.5 m, so the painted rim band is about 10 px wide."""
+
+    @property
+    def roi_fovy_deg(self) -> float:
+        """Field of view of a camera that sees exactly the region of interest."""
+        return math.degrees(2.0 * math.atan(0.5 * self.roi_size / self.distance))
 
 
 @dataclass(frozen=True)

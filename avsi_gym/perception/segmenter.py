@@ -1,0 +1,260 @@
+"""The rim segmenter: a trained :class:`AsymmetricUNet` with its preprocessing, in one file.
+
+A segmenter file is ``torch.save`` of a plain dict (read back with ``weights_only=True``)::
+
+    format       "avsi-gym-segmenter"
+    version      1
+    arch         {"in_channels": 3 | 1, "base_channels": int}
+    input_mode   "rgb" | "gray" (gray: cv2.cvtColor RGB2GRAY, as in training)
+    height/width the resolution the network was trained at; other images are resized to it
+    mean/std     per input channel, of pixel values scaled to [0, 1] (from the training split)
+    threshold    on the sigmoid probability, for ``predict``
+    roi_size_m   side of the region of interest the training crops covered (None: unknown)
+    state_dict   the network's weights (CPU tensors)
+    train        metadata: epochs, best val IoU, data path, command line, torch version, date
+
+``avsi-train segmentation`` writes these; ``load_segmenter("unet")`` loads the default one.
+IoU helpers live here too, so training and evaluation measure the same thing.
+"""
+
+from __future__ import annotations
+
+import copy
+import zipfile
+from collections.abc import Sequence
+from pathlib import Path
+from pickle import UnpicklingError
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+from avsi_gym.perception.unet import AsymmetricUNet, DoubleConv
+
+FORMAT = "avsi-gym-segmenter"
+VERSION = 1
+CHECKPOINT_FORMAT = "avsi-gym-segmenter-checkpoint"
+"""The ``format`` of ``avsi-train segmentation``'s ``last.pt`` (resumable state, not a segmenter file)."""
+INPUT_MODES = {"rgb": 3, "gray": 1}  # input_mode -> network input channels
+REQUIRED_KEYS = ("format", "version", "arch", "input_mode", "height", "width", "mean", "std", "threshold",
+                 "roi_size_m", "state_dict", "train")  # fmt: skip
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+DEFAULT_WEIGHTS: dict[str, Path] = {"unet": WEIGHTS_DIR / "unet_rgb.pt", "unet-gray": WEIGHTS_DIR / "unet_gray.pt"}
+_MAKE_DEFAULT = {"unet": "", "unet-gray": " --gray"}  # the training flags of each default model
+
+
+# --------------------------------------------------------------------------- preprocessing and IoU
+
+
+def to_input_image(rgb: np.ndarray, input_mode: str) -> np.ndarray:
+    """(H, W, 3) uint8 RGB -> (H, W, C) uint8 as the network sees it; the one conversion training uses too."""
+    if input_mode == "gray":
+        return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)[..., None]
+    return rgb
+
+
+def normalize(images: torch.Tensor, mean: Sequence[float], std: Sequence[float]) -> torch.Tensor:
+    """(N, C, H, W) float in [0, 1] -> standardized network input."""
+    m = torch.as_tensor(mean, dtype=images.dtype, device=images.device).view(1, -1, 1, 1)
+    s = torch.as_tensor(std, dtype=images.dtype, device=images.device).view(1, -1, 1, 1)
+    return (images - m) / s
+
+
+def mask_iou(pred: np.ndarray, label: np.ndarray) -> float:
+    """IoU of two boolean masks; 1 when both are empty (nothing to find, nothing found)."""
+    pred, label = np.asarray(pred, dtype=bool), np.asarray(label, dtype=bool)
+    if pred.shape != label.shape:
+        raise ValueError(f"mask shapes differ: {pred.shape} vs {label.shape}")
+    union = np.count_nonzero(pred | label)
+    return 1.0 if union == 0 else np.count_nonzero(pred & label) / union
+
+
+def mean_iou(preds: Sequence[np.ndarray] | np.ndarray, labels: Sequence[np.ndarray] | np.ndarray) -> float:
+    """Per-image IoU averaged over images (the paper's and our reported number)."""
+    if len(preds) != len(labels):
+        raise ValueError(f"{len(preds)} predictions but {len(labels)} labels")
+    if len(preds) == 0:
+        raise ValueError("mean IoU of no images")
+    return float(np.mean([mask_iou(p, t) for p, t in zip(preds, labels)]))
+
+
+def fuse_for_inference(model: AsymmetricUNet) -> nn.Module:
+    """A copy with every BatchNorm folded into its conv (eval statistics): same output, fewer passes."""
+    fused = copy.deepcopy(model).eval()
+    for block in fused.modules():
+        if isinstance(block, DoubleConv):
+            conv1, bn1, relu1, conv2, bn2, relu2 = list(block)
+            layers = [fuse_conv_bn_eval(conv1, bn1), relu1, fuse_conv_bn_eval(conv2, bn2), relu2]
+            for i, layer in enumerate(layers):
+                block[i] = layer
+            del block[4:]
+    return fused
+
+
+# --------------------------------------------------------------------------- the segmenter
+
+
+class Segmenter:
+    """A trained rim segmentation network plus what it needs to see images as in training."""
+
+    def __init__(
+        self,
+        model: AsymmetricUNet,
+        *,
+        input_mode: str,
+        height: int,
+        width: int,
+        mean: Sequence[float],
+        std: Sequence[float],
+        threshold: float = 0.5,
+        roi_size_m: float | None = None,
+        train_info: dict[str, Any] | None = None,
+    ) -> None:
+        if input_mode not in INPUT_MODES:
+            raise ValueError(f"input_mode must be one of {sorted(INPUT_MODES)}, got {input_mode!r}")
+        channels = INPUT_MODES[input_mode]
+        if model.in_channels != channels or len(mean) != channels or len(std) != channels:
+            raise ValueError(f"input_mode {input_mode!r} needs {channels} input channel(s): the network has "
+                             f"{model.in_channels}, mean {len(mean)}, std {len(std)}")  # fmt: skip
+        if not 0.0 < threshold < 1.0:
+            raise ValueError(f"threshold must lie in (0, 1), got {threshold}")
+        self.model = model.cpu().eval()
+        self.input_mode = input_mode
+        self.height, self.width = int(height), int(width)
+        self.mean = [float(v) for v in mean]
+        self.std = [float(v) for v in std]
+        self.threshold = float(threshold)
+        self.roi_size_m = None if roi_size_m is None else float(roi_size_m)
+        self.train_info = dict(train_info or {})
+        self._net: nn.Module | None = None  # fused, channels-last copy, made on first use
+
+    # ----------------------------------------------------------------- file
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "arch": {"in_channels": self.model.in_channels, "base_channels": self.model.base_channels},
+            "input_mode": self.input_mode,
+            "height": self.height,
+            "width": self.width,
+            "mean": self.mean,
+            "std": self.std,
+            "threshold": self.threshold,
+            "roi_size_m": self.roi_size_m,
+            "state_dict": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
+            "train": self.train_info,
+        }
+
+    def save(self, path: str | Path) -> Path:
+        """Write the segmenter file; written to a temp name and renamed, so a crash never leaves half a file."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(self.to_dict(), tmp)
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def from_dict(cls, data: Any, source: str = "<dict>") -> Segmenter:
+        """Check a loaded dict field by field; every problem is a ValueError naming ``source``."""
+        if not isinstance(data, dict) or data.get("format") != FORMAT:
+            found = data.get("format") if isinstance(data, dict) else type(data).__name__
+            hint = " (a training checkpoint? load <out>/<name>.pt instead)" if found == CHECKPOINT_FORMAT else ""
+            raise ValueError(f"{source}: not an avsi-gym segmenter file (format {found!r}, expected {FORMAT!r}){hint}")
+        if data.get("version") != VERSION:
+            raise ValueError(f"{source}: segmenter file version {data.get('version')!r} is not supported "
+                             f"(this avsi-gym reads version {VERSION})")  # fmt: skip
+        missing = [k for k in REQUIRED_KEYS if k not in data]
+        if missing:
+            raise ValueError(f"{source}: segmenter file lacks keys {missing}")
+        arch = data["arch"]
+        try:
+            model = AsymmetricUNet(int(arch["in_channels"]), int(arch["base_channels"]))
+            model.load_state_dict(data["state_dict"], strict=True)
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise ValueError(f"{source}: weights do not match the architecture {arch!r}: {exc}") from None
+        try:
+            return cls(model, input_mode=data["input_mode"], height=data["height"], width=data["width"],
+                       mean=data["mean"], std=data["std"], threshold=data["threshold"],
+                       roi_size_m=data["roi_size_m"], train_info=data["train"])  # fmt: skip
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{source}: invalid segmenter settings: {exc}") from None
+
+    @classmethod
+    def load(cls, path: str | Path) -> Segmenter:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"segmenter file not found: {path}")
+        try:
+            data = torch.load(path, map_location="cpu", weights_only=True)
+        except (EOFError, OSError, RuntimeError, UnpicklingError, zipfile.BadZipFile, ValueError) as exc:
+            raise ValueError(f"{path}: not a readable avsi-gym segmenter file (truncated or corrupt?): {exc}") from None
+        return cls.from_dict(data, str(path))
+
+    # ----------------------------------------------------------------- inference
+
+    def _inference_net(self) -> nn.Module:
+        if self._net is None:
+            # BN folding and channels-last memory make the small-channel convs ~35% faster on CPU.
+            self._net = fuse_for_inference(self.model).to(memory_format=torch.channels_last)
+        return self._net
+
+    def _check_image(self, rgb: np.ndarray) -> None:
+        if not isinstance(rgb, np.ndarray):
+            raise ValueError(f"expected an RGB image as a numpy array, got {type(rgb).__name__}")
+        if rgb.dtype != np.uint8:
+            raise ValueError(f"expected a uint8 RGB image, got dtype {rgb.dtype}")
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] < 1 or rgb.shape[1] < 1:
+            raise ValueError(f"expected an (H, W, 3) RGB image, got shape {rgb.shape}")
+
+    def predict_proba(self, rgb: np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 RGB -> (H, W) float32 rim probability, at the input's resolution."""
+        self._check_image(rgb)
+        h, w = rgb.shape[:2]
+        if (h, w) != (self.height, self.width):
+            # Only the resolution is adapted: the image must show the same region of interest.
+            # INTER_AREA averages when shrinking but is blocky when enlarging.
+            shrink = h * w > self.height * self.width
+            interpolation = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+            rgb = cv2.resize(rgb, (self.width, self.height), interpolation=interpolation)
+        image = to_input_image(rgb, self.input_mode)
+        x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float().div_(255.0)
+        x = normalize(x, self.mean, self.std).contiguous(memory_format=torch.channels_last)
+        with torch.inference_mode():
+            proba = torch.sigmoid(self._inference_net()(x))[0, 0].numpy().astype(np.float32)
+        if (h, w) != (self.height, self.width):
+            proba = cv2.resize(proba, (w, h), interpolation=cv2.INTER_LINEAR)
+        return proba
+
+    def predict(self, rgb: np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 RGB -> (H, W) bool rim mask."""
+        return self.predict_proba(rgb) > self.threshold
+
+    def __repr__(self) -> str:
+        return (f"Segmenter(input_mode={self.input_mode!r}, {self.height}x{self.width}, "
+                f"base_channels={self.model.base_channels}, threshold={self.threshold})")  # fmt: skip
+
+
+def load_segmenter(name_or_path: str | Path) -> Segmenter:
+    """A default model by name (``"unet"``, ``"unet-gray"``) or a segmenter file by path."""
+    key = str(name_or_path)
+    if key in DEFAULT_WEIGHTS:
+        path = DEFAULT_WEIGHTS[key]
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"default segmenter {key!r} has no weights yet at {path}; make them with "
+                f"'avsi-train segmentation --data data/{_MAKE_DEFAULT[key]} --out runs/seg' "
+                f"and copy runs/seg/{path.name} to {path}"
+            )
+        return Segmenter.load(path)
+    path = Path(name_or_path)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"segmenter file not found: {path} (nor is it a default name: {', '.join(DEFAULT_WEIGHTS)})"
+        )
+    return Segmenter.load(path)

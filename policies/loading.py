@@ -1,0 +1,214 @@
+"""Load a policy for evaluation by name or path, all with SB3's ``predict``.
+
+``load_policy("scripted", env)`` is the paper's controller. ``load_policy("run/best_model.zip", env)``
+is a residual model trained by ``avsi-train residual`` (or RL Zoo) wrapped as
+:class:`ResidualModelPolicy`: given the *base* env's observation, it runs the
+scripted controller itself, builds the residual observation, asks the model and
+returns the *total* action. So ``eval.trial`` runs every policy on the plain
+``AVSI/ShuntInsertion-v0`` env, and a scripted policy and a model are
+interchangeable wherever ``predict`` is called.
+
+What the model needs besides its weights (``alpha``, the task it was trained on)
+is read from a JSON file beside it: ``<stem>.json`` (``best_model.json`` next to
+``best_model.zip``), else ``config.json`` in its folder or the folder above
+(``runs/NAME/config.json`` for checkpoints). Without one (an RL Zoo model) the
+defaults apply: ``ARM_ALPHA`` and the insertion task, with a warning.
+
+A model trained on a stage drives only that stage: a residual learned on
+``Insertion-v0`` adds nothing while a full trial is still dilating (the scripted
+dilation runs alone), one learned on ``Dilation-v0`` drives PSM1 in the dilation
+stage only.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+import zipfile
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from avsi_gym.envs.observation import OBS_DIM, ObsView
+from avsi_gym.motion import ARM_ACTION_DIM
+from policies.residual import compose, residual_alpha
+from policies.scripted import ScriptedConfig, ScriptedPolicy
+
+SHIPPED_MODELS: dict[str, Path] = {
+    "residual": Path(__file__).with_name("weights") / "residual_insertion_sac.zip",
+}
+"""Names of the models shipped with the package -> their files."""
+
+TASK_STAGES: dict[str, tuple[str, ...]] = {
+    "dilation": ("dilation",),
+    "insertion": ("insertion", "release"),
+    "full": ("dilation", "insertion", "release"),
+}
+"""The stages in which a residual trained on each task is applied."""
+
+
+class PolicyLoadError(ValueError):
+    """A model file that cannot serve as a policy here; the message names the file and why."""
+
+
+def load_policy(path_or_name: str | Path, env: gym.Env, config: ScriptedConfig | None = None):
+    """A policy with SB3's ``predict`` for ``env`` (a base AVSI env).
+
+    ``"scripted"``: :class:`ScriptedPolicy` with ``config``. A name in
+    :data:`SHIPPED_MODELS` or a path to an SB3 ``.zip``: :class:`ResidualModelPolicy`
+    on top of the scripted controller with ``config`` (the table's ablations).
+    Raises ``FileNotFoundError`` (missing file) or :class:`PolicyLoadError` (not a
+    readable SB3 model, unknown algorithm, spaces that do not fit ``env``).
+    """
+    if str(path_or_name) == "scripted":
+        return ScriptedPolicy.for_env(env, config)
+    path = _resolve(path_or_name)
+    meta = read_metadata(path)
+    model = _load_model(path, meta.get("algo"))
+    return ResidualModelPolicy(model, env, meta, config, source=path)
+
+
+def _resolve(path_or_name: str | Path) -> Path:
+    name = str(path_or_name)
+    if name in SHIPPED_MODELS:
+        path = SHIPPED_MODELS[name]
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"the shipped model {name!r} is not there yet ({path}); train one with "
+                f"'avsi-train residual --env AVSI/InsertionResidual-v0 --algo sac --out runs/NAME' "
+                f"and copy runs/NAME/best_model.zip and best_model.json to {path.with_suffix('.zip')} and {path.with_suffix('.json')}"
+            )
+        return path
+    path = Path(name)
+    if not path.is_file():
+        known = ", ".join(["scripted", *SHIPPED_MODELS])
+        raise FileNotFoundError(f"policy file not found: {path} (nor is it a known name: {known})")
+    return path
+
+
+def read_metadata(path: Path) -> dict[str, Any]:
+    """The JSON beside a model (see the module docstring), or {} when there is none."""
+    for candidate in (path.with_suffix(".json"), path.parent / "config.json", path.parent.parent / "config.json"):
+        if candidate.is_file():
+            try:
+                data = json.loads(candidate.read_text())
+            except json.JSONDecodeError as exc:
+                raise PolicyLoadError(f"{candidate}: the metadata of {path} is not valid JSON ({exc})") from None
+            # A run's config.json keeps the models' metadata under "residual_meta".
+            return data.get("residual_meta", data)
+    return {}
+
+
+def detect_algo(path: Path) -> str:
+    """``"sac"``, ``"td3"`` or ``"ppo"`` from what an SB3 zip holds."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = set(z.namelist())
+            data = json.loads(z.read("data")) if "data" in names else None
+    except (zipfile.BadZipFile, OSError, json.JSONDecodeError, EOFError) as exc:
+        raise PolicyLoadError(f"{path}: not a readable SB3 model zip (truncated or corrupt: {exc})") from None
+    if data is None:
+        # A truncated SB3 zip can still open: the torch archive inside it has its own directory.
+        raise PolicyLoadError(f"{path}: not a complete SB3 model zip (truncated or corrupt: no 'data' entry)")
+    # Each algorithm saves attributes only it has.
+    if "policy_delay" in data:
+        return "td3"
+    if "target_entropy" in data:
+        return "sac"
+    if "clip_range" in data:
+        return "ppo"
+    raise PolicyLoadError(f"{path}: an SB3 model of an algorithm other than SAC, TD3 or PPO")
+
+
+_MODEL_CACHE: dict[tuple[str, int, int], Any] = {}
+
+
+def _load_model(path: Path, algo: str | None):
+    """The SB3 model in ``path`` (cached per file version: Table I loads it once per trial)."""
+    from stable_baselines3 import PPO, SAC, TD3
+
+    classes = {"sac": SAC, "td3": TD3, "ppo": PPO}
+    algo = (algo or detect_algo(path)).lower()
+    if algo not in classes:
+        raise PolicyLoadError(f"{path}: unknown algorithm {algo!r} in its metadata (known: {', '.join(classes)})")
+    stat = path.stat()
+    key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+    if key not in _MODEL_CACHE:
+        detect_algo(path)  # a clear message for a corrupt zip before SB3's own
+        try:
+            _MODEL_CACHE[key] = classes[algo].load(path, device="cpu")
+        except Exception as exc:  # SB3 raises many kinds for a bad file
+            raise PolicyLoadError(f"{path}: could not load it as an SB3 {algo.upper()} model ({type(exc).__name__}: {exc})") from exc
+    return _MODEL_CACHE[key]
+
+
+class ResidualModelPolicy:
+    """A trained residual on top of the scripted controller; ``predict`` as SB3's.
+
+    Takes base-env observations (38) and returns total actions for the base env.
+    """
+
+    def __init__(
+        self,
+        model,
+        env: gym.Env,
+        meta: dict[str, Any],
+        config: ScriptedConfig | None = None,
+        source: Path | str = "<model>",
+    ) -> None:
+        self.model, self.source = model, Path(source)
+        n_env = int(np.prod(env.action_space.shape))
+        n_model = _check_spaces(model, n_env, self.source)
+        residual = meta.get("residual", meta)  # best_model.json nests it; config.json too
+        self.task = residual.get("task") or ("dilation" if n_model == ARM_ACTION_DIM else "insertion")
+        if "alpha" not in residual:
+            warnings.warn(f"{self.source}: no metadata beside it; assuming the default alpha and task {self.task!r}",
+                          stacklevel=3)  # fmt: skip
+        if self.task not in TASK_STAGES:
+            raise PolicyLoadError(f"{self.source}: unknown task {self.task!r} in its metadata")
+        self.alpha = residual_alpha(residual.get("alpha"), n_model // ARM_ACTION_DIM)
+        self.dims = slice(0, n_model)  # a 7-wide (dilation) residual drives PSM1, the first arm
+        trained = residual.get("scripted_config") or {}
+        # The table's ablation (config) decides dilate/screw; the rest of the tuning is the training's.
+        base_config = replace(ScriptedConfig(**trained), dilate=config.dilate, screw=config.screw) if config else ScriptedConfig(**trained)
+        self.scripted = ScriptedPolicy.for_env(env, base_config)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        obs = np.asarray(observation, dtype=np.float64)
+        single = obs.ndim == 1
+        batch = obs[None] if single else obs
+        base, _ = self.scripted.predict(batch, episode_start=episode_start, deterministic=True)
+        base = np.clip(base, -1.0, 1.0).astype(np.float32)
+        res_obs = np.concatenate([batch, base[:, self.dims]], axis=1)
+        residual, _ = self.model.predict(res_obs, deterministic=deterministic)
+        active = np.array([ObsView(o).stage_name in TASK_STAGES[self.task] for o in batch])
+        total = base.copy()
+        total[:, self.dims] = np.where(active[:, None], compose(base[:, self.dims], residual, self.alpha), base[:, self.dims])
+        return (total[0] if single else total), None
+
+    def reset(self) -> None:
+        self.scripted.reset()
+
+
+def _check_spaces(model, n_env: int, source: Path) -> int:
+    """The model's action size, after checking that it fits a residual on this env."""
+    act, obs = model.action_space, model.observation_space
+    if not isinstance(act, gym.spaces.Box) or len(act.shape) != 1 or act.shape[0] % ARM_ACTION_DIM:
+        raise PolicyLoadError(f"{source}: action space {act} is not a residual of whole arms ({ARM_ACTION_DIM} per arm)")
+    n_model = act.shape[0]
+    if n_model > n_env:
+        raise PolicyLoadError(f"{source}: a residual for {n_model} action dimensions cannot drive this env's {n_env}")
+    expected = (OBS_DIM + n_model,)
+    if obs.shape != expected:
+        raise PolicyLoadError(
+            f"{source}: observation space shape {obs.shape} does not match the residual observation {expected} "
+            f"(the {OBS_DIM}-element AVSI observation plus the {n_model}-element scripted action); "
+            "was it trained on a residual env (AVSI/...Residual-v0)?"
+        )
+    return n_model
+
+
+__all__ = ["PolicyLoadError", "ResidualModelPolicy", "SHIPPED_MODELS", "detect_algo", "load_policy", "read_metadata"]

@@ -1,0 +1,284 @@
+"""Residual policies: a learned correction added to the paper's scripted controller.
+
+``a = clip(a_scripted(obs) + alpha * a_residual, -1, 1)``, ``a_residual`` in
+``Box(-1, 1)``, ``alpha`` per action dimension. :class:`ResidualWrapper` turns any
+AVSI env into the residual env an agent learns in; the registered ids
+``AVSI/DilationResidual-v0``, ``AVSI/InsertionResidual-v0`` and
+``AVSI/ShuntInsertionResidual-v0`` build it in one line through
+:func:`make_residual_env`::
+
+    env = gym.make("AVSI/InsertionResidual-v0", perception="oracle", randomize=True)
+
+A residual of exactly zero gives back the scripted baseline's episode bit for bit
+(the wrapper calls the controller once per observation, as ``eval.trial`` does).
+:func:`zero_output_layer` makes a fresh SB3 model act exactly zero, so an untrained
+agent *is* the baseline.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from avsi_gym.envs import _docs
+from avsi_gym.envs.reward import RewardWeights, progress_potential, shaped_reward
+from avsi_gym.motion import ARM_ACTION_DIM
+from policies.scripted import ScriptedConfig, ScriptedPolicy
+
+ARM_ALPHA: tuple[float, ...] = (0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.0)
+"""Default ``alpha`` of one arm: translation and rotation may change by 20% of the
+speed limits (5 mm/s, 0.2 rad/s); the jaw stays scripted (0), because a residual
+on an open/close command can only learn to drop the rim or the shunt early."""
+
+RESIDUAL_BASES: dict[str, str] = {
+    "AVSI/DilationResidual-v0": "AVSI/Dilation-v0",
+    "AVSI/InsertionResidual-v0": "AVSI/Insertion-v0",
+    "AVSI/ShuntInsertionResidual-v0": "AVSI/ShuntInsertion-v0",
+}
+"""Registered residual id -> the base env it wraps."""
+
+REWARD_MODES = ("shaped", "sparse")
+
+
+def residual_alpha(alpha: float | Sequence[float] | None, n_arms: int) -> np.ndarray:
+    """``alpha`` as one float32 per action dimension.
+
+    Accepts ``None`` (:data:`ARM_ALPHA` for every arm), a scalar (every dimension),
+    7 values (repeated for each driven arm) or one value per dimension.
+    """
+    n = ARM_ACTION_DIM * n_arms
+    if alpha is None:
+        alpha = ARM_ALPHA
+    a = np.asarray(alpha, dtype=np.float32).ravel()
+    if a.size == 1:
+        a = np.full(n, a[0], dtype=np.float32)
+    elif a.size == ARM_ACTION_DIM and n != ARM_ACTION_DIM:
+        a = np.tile(a, n_arms)
+    if a.shape != (n,):
+        raise ValueError(f"alpha must be a scalar, {ARM_ACTION_DIM} values per arm or {n} values, got {a.size}")
+    if not np.isfinite(a).all() or (a < 0).any():
+        raise ValueError(f"alpha must be finite and non-negative, got {a.tolist()}")
+    return a
+
+
+def compose(base: np.ndarray, residual: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """The total action ``clip(base + alpha * clip(residual, -1, 1), -1, 1)`` (float32)."""
+    res = np.clip(np.asarray(residual, dtype=np.float32), -1.0, 1.0)
+    return np.clip(np.asarray(base, dtype=np.float32) + alpha * res, -1.0, 1.0).astype(np.float32)
+
+
+class ResidualWrapper(gym.Wrapper):
+    __doc__ = f"""
+    ## Description
+    A residual-RL view of an AVSI env: each step the paper's scripted controller
+    (:class:`policies.scripted.ScriptedPolicy`, planned on the episode's first
+    observation and reset on every ``reset``) proposes ``a_base``; the agent adds
+    a bounded correction. The env underneath, its episode end and its success
+    test are unchanged.
+
+    ## Action space
+    `Box(-1, 1, (n,), float32)`, the residual `r`, with `n` the base env's action
+    size (7 for Dilation, 14 otherwise). The base env receives
+    `clip(a_base + alpha * clip(r, -1, 1), -1, 1)`, dimension by dimension, in the
+    base env's action units:
+    {_docs.ARM_ACTION_TABLE}
+    `alpha` defaults to 0.2 for the translation and rotation entries and 0 for the
+    jaw of each arm (`policies.residual.ARM_ALPHA`). NaN or infinite residuals
+    raise `ValueError`.
+
+    ## Observation space
+    `Box(low, high, (38 + n,), float64)`: the base env's observation followed by
+    the scripted action the residual will be added to.
+
+    | index     | observation                          | unit | source |
+    |-----------|--------------------------------------|------|--------|
+    | 0-37      | the base env's observation (below)   |      | the base env |
+    | 38-(37+n) | scripted action `a_base` for this observation | [-1, 1] | `ScriptedPolicy.predict`, clipped to [-1, 1] |
+
+    The base observation:
+    {_docs.OBSERVATION_TABLE}
+    ## Rewards
+    `reward="shaped"` (default): the terms of `avsi_gym.envs.reward` (success,
+    progress potential, rim-strain and time penalties; weights in
+    `RewardWeights`). `reward="sparse"`: the base env's 1 on success.
+
+    ## Episode end
+    The base env's: terminated when it judges the trial, truncated at its time
+    limit or when the physics diverges. Success stays the paper's.
+
+    ## Info
+    The base env's info, plus:
+
+    | key               | meaning |
+    |-------------------|---------|
+    | `base_action`     | the scripted action applied this step (float32, before the residual) |
+    | `residual_action` | the residual as given, clipped to [-1, 1] |
+    | `total_action`    | what the base env received |
+    | `reward_terms`    | the shaped reward's terms (`success`, `progress`, `strain`, `time`, `total`, `potential`); present in both reward modes |
+    | `sparse_reward`   | the base env's own reward |
+
+    `reset` also puts `base_action` (the first scripted action) in its info.
+
+    ## Arguments
+    | argument          | default  | meaning |
+    |-------------------|----------|---------|
+    | `env`             |          | an AVSI env (any wrapper of `AVSIEnv`) |
+    | `alpha`           | None     | residual scale: scalar, 7 per arm, or one per dimension; None: `ARM_ALPHA` |
+    | `scripted_config` | None     | `ScriptedConfig` of the baseline (default: dilation + screw) |
+    | `reward`          | `"shaped"` | `"shaped"` or `"sparse"` |
+    | `reward_weights`  | None     | `RewardWeights` (or a dict of its fields) for the shaped reward |
+
+    ## Version history
+    * v0: initial release.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        alpha: float | Sequence[float] | None = None,
+        scripted_config: ScriptedConfig | None = None,
+        reward: str = "shaped",
+        reward_weights: RewardWeights | dict | None = None,
+    ) -> None:
+        super().__init__(env)
+        if reward not in REWARD_MODES:
+            raise ValueError(f"reward must be one of {REWARD_MODES}, got {reward!r}")
+        base = env.unwrapped
+        self.n_action = int(np.prod(env.action_space.shape))
+        self.alpha = residual_alpha(alpha, len(base.active_arms))
+        self.scripted = ScriptedPolicy.for_env(env, scripted_config)
+        self.reward_mode = reward
+        if isinstance(reward_weights, dict):
+            reward_weights = RewardWeights(**reward_weights)
+        self.reward_weights = reward_weights or RewardWeights()
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(self.n_action,), dtype=np.float32)
+        low, high = env.observation_space.low, env.observation_space.high
+        self.observation_space = spaces.Box(
+            np.concatenate([low, -np.ones(self.n_action)]),
+            np.concatenate([high, np.ones(self.n_action)]),
+            dtype=np.float64,
+        )
+        self._base_action = np.zeros(self.n_action, dtype=np.float32)
+        self._potential = 0.0
+
+    def _observe(self, obs: np.ndarray, starting: bool) -> np.ndarray:
+        """Ask the controller for this observation's action (once: it is stateful)."""
+        action, _ = self.scripted.predict(obs, episode_start=[starting], deterministic=True)
+        self._base_action = np.clip(action, -1.0, 1.0).astype(np.float32)
+        return np.concatenate([obs, self._base_action]).astype(np.float64)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.scripted.reset()
+        res_obs = self._observe(obs, starting=True)
+        self._potential = progress_potential(self.env.unwrapped, self.reward_weights)
+        return res_obs, {**info, "base_action": self._base_action.copy()}
+
+    def step(self, action):
+        res = np.asarray(action, dtype=np.float32)
+        if res.shape != self.action_space.shape:
+            raise ValueError(f"residual action must have shape {self.action_space.shape}, got {res.shape}")
+        if not np.isfinite(res).all():
+            raise ValueError(f"residual action contains NaN or infinite values at {np.flatnonzero(~np.isfinite(res)).tolist()}")
+        base = self._base_action
+        total = compose(base, res, self.alpha)
+        obs, sparse, terminated, truncated, info = self.env.step(total)
+        terms = self._reward_terms(info, terminated)
+        reward = terms["total"] if self.reward_mode == "shaped" else float(sparse)
+        info = {
+            **info,
+            "base_action": base.copy(),
+            "residual_action": np.clip(res, -1.0, 1.0),
+            "total_action": total,
+            "reward_terms": terms,
+            "sparse_reward": float(sparse),
+        }
+        return self._observe(obs, starting=False), float(reward), terminated, truncated, info
+
+    def _reward_terms(self, info: dict, terminated: bool) -> dict[str, float]:
+        if info.get("sim_unstable"):
+            # A diverged state has no meaningful pose or strain: no progress, no penalty
+            # beyond the lost success (the episode is truncated).
+            return {"success": 0.0, "progress": 0.0, "strain": 0.0, "time": 0.0, "total": 0.0,
+                    "potential": self._potential}  # fmt: skip
+        terms = shaped_reward(self.env.unwrapped, info, terminated, self._potential, self.reward_weights)
+        self._potential = terms.potential
+        return terms.as_dict()
+
+    def residual_config(self) -> dict[str, Any]:
+        """What a saved model needs to be re-run: alpha, reward, scripted config (JSON-ready)."""
+        return {
+            "alpha": self.alpha.tolist(),
+            "reward": self.reward_mode,
+            "reward_weights": asdict(self.reward_weights),
+            "scripted_config": asdict(self.scripted.config),
+            "task": self.env.unwrapped.task,
+        }
+
+
+def make_residual_env(
+    base_id: str = "AVSI/Insertion-v0",
+    alpha: float | Sequence[float] | None = None,
+    scripted_config: ScriptedConfig | dict | None = None,
+    reward: str = "shaped",
+    reward_weights: RewardWeights | dict | None = None,
+    **env_kwargs: Any,
+) -> ResidualWrapper:
+    """Entry point of the registered residual ids: ``gym.make(base_id, **env_kwargs)`` wrapped.
+
+    ``env_kwargs`` are the base env's constructor arguments (``perception``,
+    ``randomize``, ``noise``, ``shunt_od_mm``, ``render_mode``, ...).
+    """
+    if isinstance(scripted_config, dict):
+        scripted_config = ScriptedConfig(**scripted_config)
+    # The outer gym.make checks the wrapper; checking the base env too would only repeat it.
+    env = gym.make(base_id, disable_env_checker=True, **env_kwargs)
+    return ResidualWrapper(env, alpha, scripted_config, reward, reward_weights)
+
+
+def zero_output_layer(model) -> None:
+    """Zero the last layer of an SB3 SAC/TD3/PPO actor, so its deterministic action is 0.
+
+    SAC: ``actor.mu`` (tanh of a zero mean is 0). TD3: the last Linear of ``actor.mu``
+    and of ``actor_target``. PPO: ``policy.action_net`` (a zero Gaussian mean).
+    """
+    import torch
+
+    policy = model.policy
+    if hasattr(policy, "action_net"):  # on-policy (PPO, A2C)
+        layers = [policy.action_net]
+    elif hasattr(policy, "actor_target"):  # TD3 / DDPG: mu is Linear ... Linear, Tanh
+        layers = [_last_linear(policy.actor.mu), _last_linear(policy.actor_target.mu)]
+    elif hasattr(policy, "actor") and isinstance(getattr(policy.actor, "mu", None), torch.nn.Linear):  # SAC
+        layers = [policy.actor.mu]
+    else:
+        raise TypeError(f"do not know the output layer of {type(policy).__name__}")
+    with torch.no_grad():
+        for layer in layers:
+            layer.weight.zero_()
+            layer.bias.zero_()
+
+
+def _last_linear(module):
+    import torch
+
+    linears = [m for m in module.modules() if isinstance(m, torch.nn.Linear)]
+    if not linears:
+        raise TypeError(f"{type(module).__name__} has no Linear layer")
+    return linears[-1]
+
+
+__all__ = [
+    "ARM_ALPHA",
+    "RESIDUAL_BASES",
+    "ResidualWrapper",
+    "compose",
+    "make_residual_env",
+    "residual_alpha",
+    "zero_output_layer",
+]

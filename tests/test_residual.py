@@ -1,0 +1,266 @@
+"""Residual RL on the scripted controller: exact baseline at zero, clipping, checkers,
+a tiny training run that saves, resumes and loads, clear errors for bad model files,
+and trained models interchangeable with the scripted policy in ``avsi-eval``."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import avsi_gym
+from avsi_gym.envs.reward import RewardWeights
+from eval.trial import make_policy, run_episode
+from policies.loading import SHIPPED_MODELS, PolicyLoadError, load_policy
+from policies.residual import ARM_ALPHA, compose, residual_alpha
+from policies.scripted import ScriptedPolicy
+from train import residual as train_residual
+
+ORACLE = {"perception": "oracle"}  # the U-Net's weights may not exist yet
+SEED = 3
+# Checker resets are the cost: Insertion-v0 runs the scripted dilation in each one.
+FAST_RESET = {"AVSI/InsertionResidual-v0": {"dilate": False}}
+
+
+def scripted_episode(env_id: str, seed: int) -> tuple[list[np.ndarray], list[dict], list[np.ndarray]]:
+    """Observations, infos and actions of the scripted baseline on a plain env."""
+    env = gym.make(env_id, **ORACLE)
+    policy = ScriptedPolicy.for_env(env)
+    obs, _ = env.reset(seed=seed)
+    observations, infos, actions, start = [obs], [], [], True
+    while True:
+        action, _ = policy.predict(obs, episode_start=[start])
+        start = False
+        obs, _, terminated, truncated, info = env.step(action)
+        observations.append(obs), infos.append(info), actions.append(action)
+        if terminated or truncated:
+            return observations, infos, actions
+
+
+def residual_episode(env: gym.Env, seed: int, act) -> tuple[list[np.ndarray], list[dict], list[float]]:
+    obs, _ = env.reset(seed=seed)
+    observations, infos, rewards = [obs], [], []
+    while True:
+        obs, reward, terminated, truncated, info = env.step(act(obs))
+        observations.append(obs), infos.append(info), rewards.append(reward)
+        if terminated or truncated:
+            return observations, infos, rewards
+
+
+def assert_same_episode(base, res) -> None:
+    """Same length, observations, infos (the base env's keys) and applied actions, bit for bit."""
+    b_obs, b_infos, b_actions = base
+    r_obs, r_infos, _ = res
+    assert len(b_obs) == len(r_obs)
+    for a, b in zip(b_obs, r_obs):
+        np.testing.assert_array_equal(a, b[: a.shape[0]])
+    for bi, ri, action in zip(b_infos, r_infos, b_actions):
+        assert {k: ri[k] for k in bi} == bi
+        np.testing.assert_array_equal(ri["total_action"], action)
+
+
+@pytest.fixture(scope="module")
+def baseline():
+    return scripted_episode("AVSI/Dilation-v0", SEED)
+
+
+@pytest.fixture()
+def dilation_residual():
+    env = gym.make("AVSI/DilationResidual-v0", **ORACLE)
+    yield env
+    env.close()
+
+
+def test_zero_residual_reproduces_the_baseline_episode_exactly(baseline, dilation_residual):
+    res = residual_episode(dilation_residual, SEED, lambda obs: np.zeros(7, np.float32))
+    assert_same_episode(baseline, res)
+    assert res[1][-1]["is_success"] == baseline[1][-1]["is_success"]
+    # The residual sees what the base does: the scripted action is in the observation.
+    np.testing.assert_array_equal(res[0][1][38:], res[1][1]["base_action"])
+
+
+def test_shaped_reward_is_the_sum_of_its_documented_terms(baseline, dilation_residual):
+    _, infos, rewards = residual_episode(dilation_residual, SEED, lambda obs: np.zeros(7, np.float32))
+    terms = [i["reward_terms"] for i in infos]
+    w = RewardWeights()
+    for reward, t in zip(rewards, terms):
+        assert reward == pytest.approx(t["success"] + t["progress"] + t["strain"] + t["time"])
+        assert t["time"] == pytest.approx(-w.time * 0.04)
+    assert infos[-1]["is_success"] and terms[-1]["success"] == w.success
+    assert sum(t["success"] for t in terms) == w.success  # paid once
+    # Potential-based: the progress terms telescope to w * (phi_end - phi_start).
+    assert sum(t["progress"] for t in terms) == pytest.approx(w.progress * terms[-1]["potential"] - w.progress * 0.0)
+    assert all(i["sparse_reward"] == (1.0 if i["is_success"] else 0.0) for i in infos)
+
+
+@pytest.mark.parametrize("algo", train_residual.ALGOS)
+def test_fresh_model_acts_exactly_zero_and_is_the_baseline(algo, baseline, dilation_residual):
+    hp = train_residual.load_hyperparams(algo, "AVSI/DilationResidual-v0")
+    hp.algo_kwargs.update(buffer_size=1000) if algo != "ppo" else hp.algo_kwargs.update(n_steps=64, batch_size=64)
+    model = train_residual.create_model(algo, dilation_residual, hp, seed=0)
+    obs = np.stack([dilation_residual.observation_space.sample() for _ in range(16)])
+    action, _ = model.predict(obs, deterministic=True)
+    assert np.array_equal(action, np.zeros_like(action)) and action.shape == (16, 7)
+    if algo == "sac":
+        res = residual_episode(dilation_residual, SEED, lambda o: model.predict(o, deterministic=True)[0])
+        assert_same_episode(baseline, res)
+
+
+def test_total_action_is_clipped_and_the_jaw_stays_scripted(dilation_residual):
+    obs, info = dilation_residual.reset(seed=SEED)
+    base = info["base_action"]
+    residual = np.array([5, -5, 0.5, 1, -1, 0, 1], np.float32)  # out of range -> clipped to [-1, 1]
+    _, _, _, _, info = dilation_residual.step(residual)
+    alpha = np.asarray(ARM_ALPHA, np.float32)
+    np.testing.assert_array_equal(info["residual_action"], np.clip(residual, -1, 1))
+    np.testing.assert_array_equal(info["total_action"], np.clip(base + alpha * np.clip(residual, -1, 1), -1, 1))
+    assert info["total_action"][6] == base[6]  # alpha 0 on the jaw
+    # The total itself is clipped to the base env's range.
+    np.testing.assert_array_equal(compose(np.array([0.95, -0.95]), np.array([1.0, -1.0]), np.ones(2, np.float32)), [1.0, -1.0])
+    with pytest.raises(ValueError, match="NaN"):
+        dilation_residual.step(np.full(7, np.nan, np.float32))
+    with pytest.raises(ValueError, match="shape"):
+        dilation_residual.step(np.zeros(14, np.float32))
+
+
+def test_alpha_per_dimension():
+    assert residual_alpha(None, 2).tolist() == list(np.float32(ARM_ALPHA)) * 2
+    assert residual_alpha(0.5, 1).tolist() == [0.5] * 7
+    assert residual_alpha(range(14), 2).tolist() == list(range(14))
+    env = gym.make("AVSI/ShuntInsertionResidual-v0", alpha=[0.1] * 14, **ORACLE)
+    assert env.get_wrapper_attr("alpha").tolist() == list(np.float32([0.1] * 14))
+    for bad in ([0.1] * 5, -0.1, np.nan):
+        with pytest.raises(ValueError, match="alpha"):
+            residual_alpha(bad, 2)
+
+
+@pytest.mark.parametrize("env_id", avsi_gym.RESIDUAL_ENV_IDS)
+def test_env_checkers_without_warnings(env_id):
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = gym.make(env_id, shunt_od_mm=8, **ORACLE, **FAST_RESET.get(env_id, {}))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env)
+        sb3_check_env(env, warn=True)
+    # Gymnasium advises checking unwrapped envs; the residual env is a wrapper by design
+    # (its spaces exist only there), so that one advice is expected and nothing else.
+    messages = [str(w.message) for w in caught if "is different from the unwrapped version" not in str(w.message)]
+    assert messages == []
+    assert env.observation_space.shape == (38 + env.action_space.shape[0],)
+    env.close()
+
+
+def tiny_hyperparams(path: Path) -> Path:
+    path.write_text(
+        "AVSI/DilationResidual-v0:\n"
+        "  n_timesteps: 200\n  policy: MlpPolicy\n"
+        "  env_kwargs: {perception: oracle, randomize: true, noise: true}\n"
+        "  buffer_size: 2000\n  batch_size: 32\n  learning_starts: 60\n  gradient_steps: 1\n"
+        '  policy_kwargs: "dict(net_arch=[32, 32])"\n'
+        "avsi-train:\n"
+        "  AVSI/DilationResidual-v0: {critic_warmup_steps: 5, eval_freq: 100, eval_episodes: 1, checkpoint_freq: 100}\n"
+    )
+    return path
+
+
+def test_tiny_training_run_completes_saves_resumes_and_loads(tmp_path):
+    from stable_baselines3 import SAC
+
+    run = tmp_path / "run"
+    argv = ["--env", "AVSI/DilationResidual-v0", "--algo", "sac", "--n-envs", "1", "--seed", "1",
+            "--hyperparams", str(tiny_hyperparams(tmp_path / "tiny.yml")), "--out", str(run), "--no-progress"]  # fmt: skip
+    assert train_residual.main(argv) == 0
+    for name in ("config.json", "model.zip", "replay_buffer.pkl", "best_model.zip", "best_model.json",
+                 "evaluations.json", "learning_curve.png", "checkpoints/model_200_steps.zip"):  # fmt: skip
+        assert (run / name).is_file(), name
+    assert any((run / "tb").glob("events.out.tfevents.*"))
+    first = SAC.load(run / "model.zip")
+    first.load_replay_buffer(run / "replay_buffer.pkl")
+    assert first.num_timesteps == 200 and first.replay_buffer.size() == 200
+    with pytest.raises(SystemExit, match="already holds a run"):
+        train_residual.main(argv)
+
+    assert train_residual.main(["--resume", str(run), "--timesteps", "300", "--no-progress"]) == 0
+    resumed = SAC.load(run / "model.zip")
+    resumed.load_replay_buffer(run / "replay_buffer.pkl")
+    assert resumed.num_timesteps == 300 and resumed.replay_buffer.size() == 300  # nothing lost
+    history = json.loads((run / "evaluations.json").read_text())
+    assert [e["timesteps"] for e in history["evaluations"]] == [100, 200, 300]
+    assert history["seeds"] == [train_residual.EVAL_SEED_BASE]
+    assert json.loads((run / "config.json").read_text())["resumes"] == 1
+
+    env = gym.make("AVSI/Dilation-v0", **ORACLE)
+    info, steps = run_episode(env, load_policy(run / "best_model.zip", env), seed=SEED)
+    assert steps > 0 and info["failure_mode"] in (None, "D", "S")
+
+
+@pytest.fixture(scope="module")
+def zero_model(tmp_path_factory) -> Path:
+    """A fresh (zero-output) SAC model of the Dilation residual, saved as avsi-train does."""
+    out = tmp_path_factory.mktemp("zero")
+    env = gym.make("AVSI/DilationResidual-v0", **ORACLE)
+    hp = train_residual.load_hyperparams("sac", "AVSI/DilationResidual-v0")
+    hp.algo_kwargs.update(buffer_size=1000, policy_kwargs="dict(net_arch=[32, 32])")
+    train_residual.create_model("sac", env, hp, seed=0).save(out / "best_model.zip")
+    meta = {"algo": "sac", "env_id": "AVSI/DilationResidual-v0", "residual": env.get_wrapper_attr("residual_config")()}
+    (out / "best_model.json").write_text(json.dumps(meta))
+    return out / "best_model.zip"
+
+
+def test_loaded_model_and_scripted_policy_are_interchangeable_in_eval(zero_model):
+    env = gym.make("AVSI/Dilation-v0", **ORACLE)
+    scripted_info, scripted_steps = run_episode(env, make_policy("scripted", env, "dilation_screw"), seed=SEED)
+    model_info, model_steps = run_episode(env, make_policy(str(zero_model), env, "dilation_screw"), seed=SEED)
+    assert (model_info, model_steps) == (scripted_info, scripted_steps)
+    # Batched predict, as SB3's: one action row per observation.
+    policy = load_policy(zero_model, env)
+    obs, _ = env.reset(seed=SEED)
+    actions, state = policy.predict(np.stack([obs, obs]), episode_start=np.array([True, True]))
+    assert actions.shape == (2, 7) and state is None
+
+
+def test_bad_model_files_give_clear_errors(tmp_path, zero_model):
+    env = gym.make("AVSI/Dilation-v0", **ORACLE)
+    with pytest.raises(FileNotFoundError, match="missing.zip"):
+        load_policy(tmp_path / "missing.zip", env)
+    truncated = tmp_path / "truncated.zip"
+    truncated.write_bytes(zero_model.read_bytes()[:2000])
+    with pytest.raises(PolicyLoadError, match=r"truncated\.zip.*(truncated|corrupt)"):
+        load_policy(truncated, env)
+    text = tmp_path / "notes.zip"
+    text.write_text("not a model")
+    with pytest.raises(PolicyLoadError, match="notes.zip"):
+        load_policy(text, env)
+    # A model of the plain env (38 observations), not of a residual env.
+    from stable_baselines3 import SAC
+
+    plain = tmp_path / "plain.zip"
+    SAC("MlpPolicy", env, buffer_size=100, policy_kwargs={"net_arch": [8]}).save(plain)
+    with pytest.raises(PolicyLoadError, match=r"plain\.zip.*observation space"):
+        load_policy(plain, env)
+    # A 14-wide (two-arm) residual cannot drive the 7-wide Dilation env.
+    wide = tmp_path / "wide.zip"
+    residual = gym.make("AVSI/ShuntInsertionResidual-v0", **ORACLE)
+    SAC("MlpPolicy", residual, buffer_size=100, policy_kwargs={"net_arch": [8]}).save(wide)
+    with pytest.raises(PolicyLoadError, match=r"wide\.zip.*14 action dimensions"):
+        load_policy(wide, env)
+    if not SHIPPED_MODELS["residual"].is_file():  # the shipped model, before it ships
+        with pytest.raises(FileNotFoundError, match="not there yet"):
+            load_policy("residual", env)
+
+
+@pytest.mark.parametrize("algo", train_residual.ALGOS)
+def test_hyperparameter_files_build_models_for_every_residual_id(algo):
+    env = gym.make("AVSI/DilationResidual-v0", **ORACLE)
+    for env_id in avsi_gym.RESIDUAL_ENV_IDS:
+        hp = train_residual.load_hyperparams(algo, env_id)
+        assert hp.env_kwargs.get("randomize") is True and hp.avsi["eval_episodes"] > 0
+        if "buffer_size" in hp.algo_kwargs:
+            hp.algo_kwargs["buffer_size"] = 100  # the shipped 200k would allocate for nothing here
+        train_residual.create_model(algo, env, hp, seed=0)

@@ -1,0 +1,78 @@
+"""``avsi-data generate``: LUV-style segmentation data from the simulator.
+
+    avsi-data generate --n 3200 --val 805 --out data/ [--workers W] [--seed S]
+
+Writes ``data/dataset.json`` and one folder per sample under ``data/train/`` and
+``data/val/`` (format: ``avsi_gym.perception.datagen``). Re-running the same
+command resumes: finished samples are kept, missing ones are made, and a
+sample is never half written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from tqdm import tqdm
+
+from avsi_gym.cli import non_negative_int, positive_int
+from avsi_gym.perception.datagen import VIEWS_PER_SCENE, generate_scene, write_dataset_json
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="avsi-data", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    gen = sub.add_parser("generate", help="render training and validation samples")
+    gen.add_argument("--n", type=non_negative_int, default=3200, help="training samples (default 3200, as the paper)")
+    gen.add_argument("--val", type=non_negative_int, default=805, help="held-out samples (default 805, as the paper)")
+    gen.add_argument("--out", type=Path, required=True, help="dataset folder")
+    gen.add_argument("--workers", type=positive_int, default=mp.cpu_count(), help="processes (default: all cores)")
+    gen.add_argument("--seed", type=int, default=0, help="base seed; validation seeds never overlap training")
+    gen.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def _job(args: tuple[str, str, int, int, int]) -> tuple[int, int]:
+    root, split, scene, n, seed = args
+    first = scene * VIEWS_PER_SCENE
+    return generate_scene(Path(root), split, scene, n, seed), min(VIEWS_PER_SCENE, n - first)
+
+
+def generate(out: Path, n_train: int, n_val: int, workers: int, seed: int, progress: bool = True) -> int:
+    """Make every missing sample; returns how many were written this run."""
+    write_dataset_json(out, n_train, n_val, seed)
+    jobs = [
+        (str(out), split, scene, n, seed)
+        for split, n in (("train", n_train), ("val", n_val))
+        for scene in range(-(-n // VIEWS_PER_SCENE))
+    ]
+    written = 0
+    bar = tqdm(total=n_train + n_val, unit="sample", disable=not progress, desc="avsi-data")
+    if workers == 1:
+        results = map(_job, jobs)
+        for w, n in results:
+            written += w
+            bar.update(n)
+    else:
+        # spawn: each worker gets its own EGL context and MuJoCo state.
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for w, n in pool.imap_unordered(_job, jobs):
+                written += w
+                bar.update(n)
+    bar.close()
+    return written
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    written = generate(args.out, args.n, args.val, args.workers, args.seed, progress=not args.no_progress)
+    kept = args.n + args.val - written
+    print(f"{args.out}: {args.n} train + {args.val} val samples ({written} written now, {kept} already there)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
