@@ -338,10 +338,25 @@ class Run:
 
 
 def save_latest(model, run: Run, algo: str) -> None:
-    """``model.zip`` and (off-policy) ``replay_buffer.pkl``: what ``--resume`` continues from."""
-    model.save(run.model)
-    if algo in OFF_POLICY:
-        model.save_replay_buffer(run.replay_buffer)
+    """``model.zip`` and (off-policy) ``replay_buffer.pkl``: what ``--resume`` continues from.
+
+    Written to temporary files and renamed, with Ctrl-C ignored meanwhile: a second
+    Ctrl-C (or a ``timeout`` forwarding one) while saving must not leave an empty model
+    in place of the last good one.
+    """
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        tmp_model = run.model.with_name(run.model.stem + ".tmp.zip")
+        model.save(tmp_model)
+        if algo in OFF_POLICY:
+            tmp_buffer = run.replay_buffer.with_name(run.replay_buffer.name + ".tmp")
+            model.save_replay_buffer(tmp_buffer)
+            # SB3 appends .pkl to a path without that suffix.
+            written = tmp_buffer if tmp_buffer.exists() else tmp_buffer.with_name(tmp_buffer.name + ".pkl")
+            written.replace(run.replay_buffer)
+        tmp_model.replace(run.model)
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def write_json(path: Path, data: Any) -> None:
