@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from avsi_gym.perception.circle import Circle, fit_circle_lsq
 from avsi_gym.perception.datagen import read_sample, sample_folders
+from avsi_gym.perception.dataset import resolve_split
 from avsi_gym.perception.deproject import project
 from avsi_gym.perception.frames import RGBDFrame
 from avsi_gym.perception.pipeline import PipelineResult, RimPerception
@@ -34,11 +35,6 @@ from avsi_gym.perception.segmenter import load_segmenter
 
 TARGETS = {"centre_mm": 0.5, "normal_deg": 3.0, "radius_mm": 0.3}
 """Median errors the issue asks for on held-out renders."""
-
-
-def split_dir(data: Path) -> Path:
-    """A split folder, or a dataset root (then its val/)."""
-    return data / "val" if (data / "dataset.json").is_file() else data
 
 
 def true_circle(meta: dict) -> Circle:
@@ -92,9 +88,9 @@ def summarise(errors: list[dict[str, float]], n_samples: int) -> dict:
 
 
 def evaluate(data: Path, model: str, masks: str, overlays: int, out: Path | None, progress: bool = True) -> dict:
-    folders = sample_folders(split_dir(data))
+    folders = sample_folders(resolve_split(data)[1])
     if not folders:
-        raise FileNotFoundError(f"no complete samples in {split_dir(data)} (make them with 'avsi-data generate')")
+        raise FileNotFoundError(f"no complete samples in {resolve_split(data)[1]} (make them with 'avsi-data generate')")
     pipeline = RimPerception(load_segmenter(model) if masks == "network" else None, rim_thickness=PAINTED_RIM_THICKNESS)
     if out is not None:
         (out / "overlays").mkdir(parents=True, exist_ok=True)

@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -189,7 +189,7 @@ def render_view(env: gym.Env, renderer: mujoco.Renderer, base: dict, rng: np.ran
     if rng.random() < 0.3:
         rgb = cv2.GaussianBlur(rgb, (3, 3), float(rng.uniform(0.3, 1.0)))
     uv = _sensor_noise(cap.uv, rng, float(rng.uniform(2.0, 8.0)))
-    cap = PerceptionCapture(rgb, cap.depth, cap.band_gt, cap.K, cap.T_world_cam, uv)
+    cap = replace(cap, rgb=rgb, uv=uv)
     depth = structured_light_depth(cap.depth, rng, NoiseSpec().depth_sigma)
     rim = sim.rim_points()
     meta = {

@@ -107,10 +107,6 @@ def _darken_for_uv(scene: mujoco.MjvScene, ambient: float) -> None:
         g.reflectance = 0.0
 
 
-def _render_rgb(renderer: mujoco.Renderer) -> np.ndarray:
-    return renderer.render().copy()
-
-
 def capture(
     renderer: mujoco.Renderer,
     model: mujoco.MjModel,
@@ -136,7 +132,7 @@ def capture(
 
     update()
     add_rim_band(renderer.scene, rim_ring, band_rgba)
-    rgb = _render_rgb(renderer)
+    rgb = renderer.render().copy()
     renderer.enable_depth_rendering()
     depth = renderer.render().astype(np.float32)
     renderer.disable_depth_rendering()
@@ -156,7 +152,7 @@ def capture(
             _darken_for_uv(renderer.scene, appearance.uv_ambient)
             glow = np.array([*UV_GLOW_RGB, 1.0]) * np.array([appearance.glow] * 3 + [1.0])
             add_rim_band(renderer.scene, rim_ring, glow, emission=1.0)
-            uv = _render_rgb(renderer)
+            uv = renderer.render().copy()
         finally:
             headlight.ambient[:], headlight.diffuse[:], headlight.specular[:] = saved
 
