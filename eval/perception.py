@@ -131,7 +131,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    report = evaluate(args.data, args.model, args.masks, args.overlays, args.out, progress=not args.no_progress)
+    try:
+        report = evaluate(args.data, args.model, args.masks, args.overlays, args.out, progress=not args.no_progress)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"avsi-eval perception: error: {exc}", file=sys.stderr)
+        return 1
     summary = {k: v for k, v in report.items() if k != "per_sample"}
     if args.json:
         print(json.dumps(summary, indent=2))
