@@ -331,7 +331,12 @@ class AVSIEnv(gym.Env):
             sim.step(self.frame_skip)
         self._settle(FINAL_SETTLE_S)
 
-    def _evaluate(self) -> None:
+    def shunt_enclosure(self):
+        """The paper's success geometry now: is the shunt's leading end inside the vessel?
+
+        (``avsi_gym.outcome.shunt_enclosure`` on the current mesh; the verdict uses it
+        after the retract-and-settle, the shaped reward during the episode.)
+        """
         sim, shunt = self.sim, self.scene.shunt
         vessel = self.scene.vessel
         # The lumen continues below the flex into the rigid mount cup: close the
@@ -340,7 +345,7 @@ class AVSIEnv(gym.Env):
         vertices = sim.vertex_positions()
         axis = vessel_frame(self.scene)[0][:, 2]
         floor_ring = vertices[: vessel.n_around] - (vessel.lumen_depth + 2.0 * MM - vessel.free_length) * axis
-        result = shunt_enclosure(
+        return shunt_enclosure(
             np.concatenate([floor_ring, vertices]),
             sim.mesh.n_rings + 1,
             vessel.n_around,
@@ -348,6 +353,9 @@ class AVSIEnv(gym.Env):
             0.5 * shunt.outer_diameter,
             shunt.length - shunt.grip_offset,
         )
+
+    def _evaluate(self) -> None:
+        result = self.shunt_enclosure()
         mode = self._failure_mode(result.enclosed)
         self.outcome = {
             "is_success": mode is None,

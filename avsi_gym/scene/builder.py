@@ -217,6 +217,15 @@ def _vessel_bodies_xml(spec: SceneSpec, mesh: VesselMesh) -> tuple[str, str, lis
     return "\n    ".join(free_xml) + mount, flex, body_of
 
 
+CUP_CONTACT_MARGIN = 0.5e-3
+"""Contact margin of the mount cup's walls and floor, m. A released shunt that
+tumbles against the box staves otherwise penetrates them 1-3 mm within one 4 ms
+step, and the stiff contact then fires it out of the vessel at metres per second
+(seen at 30 deg / 8 mm, where it turned 7 of 16 successes into S). With the
+margin the contact engages before the overlap; in effect the cup's inner wall is
+0.5 mm further in."""
+
+
 def _mount_cup_xml(spec: SceneSpec) -> str:
     """The rigid lower vessel: a polygonal cup the shunt can rest in."""
     v = spec.vessel
@@ -234,11 +243,12 @@ def _mount_cup_xml(spec: SceneSpec) -> str:
         c = np.array([(r_in + half_t) * math.cos(a), (r_in + half_t) * math.sin(a), z_mid])
         boxes.append(
             f'<geom type="box" size="{half_t:g} {half_w:.6g} {0.5 * depth:.6g}" pos="{_fmt(c)}" '
-            f'euler="0 0 {a:.6g}" rgba="0.9 0.78 0.35 1" contype="1" conaffinity="1" group="2"/>'
+            f'euler="0 0 {a:.6g}" rgba="0.9 0.78 0.35 1" contype="1" conaffinity="1" group="2" '
+            f'margin="{CUP_CONTACT_MARGIN:g}"/>'
         )
     boxes.append(
         f'<geom type="cylinder" size="{r_in + 2 * half_t:.6g} {half_t:g}" pos="0 0 {-v.lumen_depth - half_t:.6g}" '
-        f'rgba="0.9 0.78 0.35 1" contype="1" conaffinity="1" group="2"/>'
+        f'rgba="0.9 0.78 0.35 1" contype="1" conaffinity="1" group="2" margin="{CUP_CONTACT_MARGIN:g}"/>'
     )
     boxes.append(
         f'<geom type="cylinder" size="0.02 0.004" pos="0 0 {-v.lumen_depth - 2 * half_t - 0.004:.6g}" '
