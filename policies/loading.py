@@ -12,7 +12,7 @@ What the model needs besides its weights (``alpha``, the task it was trained on)
 is read from a JSON file beside it: ``<stem>.json`` (``best_model.json`` next to
 ``best_model.zip``), else ``config.json`` in its folder or the folder above
 (``runs/NAME/config.json`` for checkpoints). Without one (an RL Zoo model) the
-defaults apply: ``ARM_ALPHA`` and the insertion task, with a warning.
+defaults apply: the insertion task and its default alpha, with a warning.
 
 A model trained on a stage drives only that stage: a residual learned on
 ``Insertion-v0`` adds nothing while a full trial is still dilating (the scripted
@@ -34,7 +34,7 @@ import numpy as np
 
 from avsi_gym.envs.observation import OBS_DIM, ObsView
 from avsi_gym.motion import ARM_ACTION_DIM
-from policies.residual import compose, residual_alpha
+from policies.residual import compose, default_alpha, residual_alpha, residual_observation
 from policies.scripted import ScriptedConfig, ScriptedPolicy
 
 SHIPPED_MODELS: dict[str, Path] = {
@@ -169,7 +169,8 @@ class ResidualModelPolicy:
                           stacklevel=3)  # fmt: skip
         if self.task not in TASK_STAGES:
             raise PolicyLoadError(f"{self.source}: unknown task {self.task!r} in its metadata")
-        self.alpha = residual_alpha(residual.get("alpha"), n_model // ARM_ACTION_DIM)
+        alpha = residual.get("alpha", default_alpha(self.task))
+        self.alpha = residual_alpha(alpha, n_model // ARM_ACTION_DIM)
         self.dims = slice(0, n_model)  # a 7-wide (dilation) residual drives PSM1, the first arm
         trained = residual.get("scripted_config") or {}
         # The table's ablation (config) decides dilate/screw; the rest of the tuning is the training's.
@@ -182,7 +183,7 @@ class ResidualModelPolicy:
         batch = obs[None] if single else obs
         base, _ = self.scripted.predict(batch, episode_start=episode_start, deterministic=True)
         base = np.clip(base, -1.0, 1.0).astype(np.float32)
-        res_obs = np.concatenate([batch, base[:, self.dims]], axis=1)
+        res_obs = residual_observation(batch, base[:, self.dims])
         residual, _ = self.model.predict(res_obs, deterministic=deterministic)
         active = np.array([ObsView(o).stage_name in TASK_STAGES[self.task] for o in batch])
         total = base.copy()

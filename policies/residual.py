@@ -26,7 +26,8 @@ import numpy as np
 from gymnasium import spaces
 
 from avsi_gym.envs import _docs
-from avsi_gym.envs.reward import RewardWeights, progress_potential, shaped_reward
+from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT, observation_bounds
+from avsi_gym.envs.reward import RewardWeights, ShapedReward
 from avsi_gym.motion import ARM_ACTION_DIM
 from policies.scripted import ScriptedConfig, ScriptedPolicy
 
@@ -34,6 +35,20 @@ ARM_ALPHA: tuple[float, ...] = (0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.0)
 """Default ``alpha`` of one arm: translation and rotation may change by 20% of the
 speed limits (5 mm/s, 0.2 rad/s); the jaw stays scripted (0), because a residual
 on an open/close command can only learn to drop the rim or the shunt early."""
+
+INSERTION_ALPHA: tuple[float, ...] = (0.0,) * ARM_ACTION_DIM + ARM_ALPHA
+"""Default ``alpha`` of the insertion task: PSM1 stays scripted. It holds the
+stretched rim, and a first residual that could move it learned to ease the pull
+until the rim slipped; the shunt arm PSM2 gets :data:`ARM_ALPHA`."""
+
+FEATURE_SCALE = 0.01
+"""Lengths in the residual observation are in centimetres: millimetre-scale
+differences in metres are too small for an MLP's inputs."""
+
+RELATIVE_FIELDS = ("grasp_point", "fixed_point_1", "fixed_point_2", "psm1_position", "psm2_position")
+"""Observation points the residual sees relative to the fitted rim centre."""
+
+LENGTH_FIELDS = ("rim_centre", "rim_radius", "shunt_od", *RELATIVE_FIELDS)
 
 RESIDUAL_BASES: dict[str, str] = {
     "AVSI/DilationResidual-v0": "AVSI/Dilation-v0",
@@ -66,6 +81,43 @@ def residual_alpha(alpha: float | Sequence[float] | None, n_arms: int) -> np.nda
     return a
 
 
+def default_alpha(task: str) -> tuple[float, ...] | None:
+    """The ``alpha`` a residual on ``task`` gets when none is given (None: :data:`ARM_ALPHA` per arm)."""
+    return INSERTION_ALPHA if task == "insertion" else None
+
+
+def residual_observation(obs: np.ndarray, base_action: np.ndarray) -> np.ndarray:
+    """What the residual agent sees: the AVSI observation with its points taken
+    relative to the fitted rim centre and its lengths in centimetres, followed by
+    the scripted action. Works on one observation or a batch (rows)."""
+    o = np.array(obs, dtype=np.float64, ndmin=2)
+    a0, a1 = OBS_LAYOUT["rim_centre"]
+    centre = o[:, a0:a1].copy()
+    for name in RELATIVE_FIELDS:
+        b0, b1 = OBS_LAYOUT[name]
+        o[:, b0:b1] -= centre
+    for name in LENGTH_FIELDS:
+        b0, b1 = OBS_LAYOUT[name]
+        o[:, b0:b1] /= FEATURE_SCALE
+    base = np.array(base_action, dtype=np.float64, ndmin=2)
+    out = np.concatenate([o, base], axis=1)
+    return out[0] if np.ndim(obs) == 1 else out
+
+
+def residual_observation_space(n_action: int) -> spaces.Box:
+    """Bounds of :func:`residual_observation` for an ``n_action``-wide residual."""
+    low, high = observation_bounds()
+    for name in RELATIVE_FIELDS:  # a difference of two bounded points
+        b0, b1 = OBS_LAYOUT[name]
+        low[b0:b1], high[b0:b1] = -2.0, 2.0
+    for name in LENGTH_FIELDS:
+        b0, b1 = OBS_LAYOUT[name]
+        low[b0:b1] /= FEATURE_SCALE
+        high[b0:b1] /= FEATURE_SCALE
+    assert low.shape == (OBS_DIM,)
+    return spaces.Box(np.concatenate([low, -np.ones(n_action)]), np.concatenate([high, np.ones(n_action)]), dtype=np.float64)
+
+
 def compose(base: np.ndarray, residual: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     """The total action ``clip(base + alpha * clip(residual, -1, 1), -1, 1)`` (float32)."""
     res = np.clip(np.asarray(residual, dtype=np.float32), -1.0, 1.0)
@@ -88,23 +140,26 @@ class ResidualWrapper(gym.Wrapper):
     base env's action units:
     {_docs.ARM_ACTION_TABLE}
     `alpha` defaults to 0.2 for the translation and rotation entries and 0 for the
-    jaw of each arm (`policies.residual.ARM_ALPHA`). NaN or infinite residuals
-    raise `ValueError`.
+    jaw of each arm (`policies.residual.ARM_ALPHA`), except that on the insertion
+    task PSM1, which holds the stretched rim, stays scripted (`INSERTION_ALPHA`).
+    NaN or infinite residuals raise `ValueError`.
 
     ## Observation space
-    `Box(low, high, (38 + n,), float64)`: the base env's observation followed by
-    the scripted action the residual will be added to.
+    `Box(low, high, (38 + n,), float64)`: the base env's observation, its points
+    relative to the fitted rim centre and its lengths in centimetres
+    (`residual_observation`), followed by the scripted action the residual will
+    be added to.
 
     | index     | observation                          | unit | source |
     |-----------|--------------------------------------|------|--------|
-    | 0-37      | the base env's observation (below)   |      | the base env |
+    | 0-37      | the base env's observation (below), with `grasp_point`, `fixed_point_*`, `psm*_position` minus `rim_centre` | cm (lengths) | the base env |
     | 38-(37+n) | scripted action `a_base` for this observation | [-1, 1] | `ScriptedPolicy.predict`, clipped to [-1, 1] |
 
-    The base observation:
+    The base observation (in metres there):
     {_docs.OBSERVATION_TABLE}
     ## Rewards
     `reward="shaped"` (default): the terms of `avsi_gym.envs.reward` (success,
-    progress potential, rim-strain and time penalties; weights in
+    progress potential, rim-strain, time and rim-slip penalties; weights in
     `RewardWeights`). `reward="sparse"`: the base env's 1 on success.
 
     ## Episode end
@@ -119,7 +174,7 @@ class ResidualWrapper(gym.Wrapper):
     | `base_action`     | the scripted action applied this step (float32, before the residual) |
     | `residual_action` | the residual as given, clipped to [-1, 1] |
     | `total_action`    | what the base env received |
-    | `reward_terms`    | the shaped reward's terms (`success`, `progress`, `strain`, `time`, `total`, `potential`); present in both reward modes |
+    | `reward_terms`    | the shaped reward's terms (`success`, `progress`, `strain`, `time`, `slip`, `total`, `potential`); present in both reward modes |
     | `sparse_reward`   | the base env's own reward |
 
     `reset` also puts `base_action` (the first scripted action) in its info.
@@ -128,13 +183,13 @@ class ResidualWrapper(gym.Wrapper):
     | argument          | default  | meaning |
     |-------------------|----------|---------|
     | `env`             |          | an AVSI env (any wrapper of `AVSIEnv`) |
-    | `alpha`           | None     | residual scale: scalar, 7 per arm, or one per dimension; None: `ARM_ALPHA` |
+    | `alpha`           | None     | residual scale: scalar, 7 per arm, or one per dimension; None: `INSERTION_ALPHA` on insertion, else `ARM_ALPHA` |
     | `scripted_config` | None     | `ScriptedConfig` of the baseline (default: dilation + screw) |
     | `reward`          | `"shaped"` | `"shaped"` or `"sparse"` |
     | `reward_weights`  | None     | `RewardWeights` (or a dict of its fields) for the shaped reward |
 
     ## Version history
-    * v0: initial release.
+    * v0: initial release (relative, centimetre observation; slip penalty; PSM1 scripted in insertion).
     """
 
     def __init__(
@@ -150,33 +205,28 @@ class ResidualWrapper(gym.Wrapper):
             raise ValueError(f"reward must be one of {REWARD_MODES}, got {reward!r}")
         base = env.unwrapped
         self.n_action = int(np.prod(env.action_space.shape))
-        self.alpha = residual_alpha(alpha, len(base.active_arms))
+        self.alpha = residual_alpha(default_alpha(base.task) if alpha is None else alpha, len(base.active_arms))
         self.scripted = ScriptedPolicy.for_env(env, scripted_config)
         self.reward_mode = reward
         if isinstance(reward_weights, dict):
             reward_weights = RewardWeights(**reward_weights)
         self.reward_weights = reward_weights or RewardWeights()
+        self.shaped = ShapedReward(self.reward_weights)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.n_action,), dtype=np.float32)
-        low, high = env.observation_space.low, env.observation_space.high
-        self.observation_space = spaces.Box(
-            np.concatenate([low, -np.ones(self.n_action)]),
-            np.concatenate([high, np.ones(self.n_action)]),
-            dtype=np.float64,
-        )
+        self.observation_space = residual_observation_space(self.n_action)
         self._base_action = np.zeros(self.n_action, dtype=np.float32)
-        self._potential = 0.0
 
     def _observe(self, obs: np.ndarray, starting: bool) -> np.ndarray:
         """Ask the controller for this observation's action (once: it is stateful)."""
         action, _ = self.scripted.predict(obs, episode_start=[starting], deterministic=True)
         self._base_action = np.clip(action, -1.0, 1.0).astype(np.float32)
-        return np.concatenate([obs, self._base_action]).astype(np.float64)
+        return residual_observation(obs, self._base_action)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         self.scripted.reset()
         res_obs = self._observe(obs, starting=True)
-        self._potential = progress_potential(self.env.unwrapped, self.reward_weights)
+        self.shaped.reset(self.env.unwrapped)
         return res_obs, {**info, "base_action": self._base_action.copy()}
 
     def step(self, action):
@@ -188,7 +238,7 @@ class ResidualWrapper(gym.Wrapper):
         base = self._base_action
         total = compose(base, res, self.alpha)
         obs, sparse, terminated, truncated, info = self.env.step(total)
-        terms = self._reward_terms(info, terminated)
+        terms = self.shaped.step(self.env.unwrapped, info, terminated).as_dict()
         reward = terms["total"] if self.reward_mode == "shaped" else float(sparse)
         info = {
             **info,
@@ -199,16 +249,6 @@ class ResidualWrapper(gym.Wrapper):
             "sparse_reward": float(sparse),
         }
         return self._observe(obs, starting=False), float(reward), terminated, truncated, info
-
-    def _reward_terms(self, info: dict, terminated: bool) -> dict[str, float]:
-        if info.get("sim_unstable"):
-            # A diverged state has no meaningful pose or strain: no progress, no penalty
-            # beyond the lost success (the episode is truncated).
-            return {"success": 0.0, "progress": 0.0, "strain": 0.0, "time": 0.0, "total": 0.0,
-                    "potential": self._potential}  # fmt: skip
-        terms = shaped_reward(self.env.unwrapped, info, terminated, self._potential, self.reward_weights)
-        self._potential = terms.potential
-        return terms.as_dict()
 
     def residual_config(self) -> dict[str, Any]:
         """What a saved model needs to be re-run: alpha, reward, scripted config (JSON-ready)."""
@@ -275,6 +315,10 @@ def _last_linear(module):
 
 __all__ = [
     "ARM_ALPHA",
+    "INSERTION_ALPHA",
+    "default_alpha",
+    "residual_observation",
+    "residual_observation_space",
     "RESIDUAL_BASES",
     "ResidualWrapper",
     "compose",

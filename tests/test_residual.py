@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 
 import avsi_gym
+from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT
 from avsi_gym.envs.reward import RewardWeights
 from eval.trial import make_policy, run_episode
 from policies.loading import SHIPPED_MODELS, PolicyLoadError, load_policy
-from policies.residual import ARM_ALPHA, compose, residual_alpha
+from policies.residual import ARM_ALPHA, compose, residual_alpha, residual_observation
 from policies.scripted import ScriptedPolicy
 from train import residual as train_residual
 
@@ -57,7 +58,7 @@ def assert_same_episode(base, res) -> None:
     r_obs, r_infos, _ = res
     assert len(b_obs) == len(r_obs)
     for a, b in zip(b_obs, r_obs):
-        np.testing.assert_array_equal(a, b[: a.shape[0]])
+        np.testing.assert_array_equal(residual_observation(a, b[a.shape[0]:]), b)
     for bi, ri, action in zip(b_infos, r_infos, b_actions):
         assert {k: ri[k] for k in bi} == bi
         np.testing.assert_array_equal(ri["total_action"], action)
@@ -88,7 +89,7 @@ def test_shaped_reward_is_the_sum_of_its_documented_terms(baseline, dilation_res
     terms = [i["reward_terms"] for i in infos]
     w = RewardWeights()
     for reward, t in zip(rewards, terms):
-        assert reward == pytest.approx(t["success"] + t["progress"] + t["strain"] + t["time"])
+        assert reward == pytest.approx(t["success"] + t["progress"] + t["strain"] + t["time"] + t["slip"])
         assert t["time"] == pytest.approx(-w.time * 0.04)
     assert infos[-1]["is_success"] and terms[-1]["success"] == w.success
     assert sum(t["success"] for t in terms) == w.success  # paid once
@@ -136,6 +137,48 @@ def test_alpha_per_dimension():
     for bad in ([0.1] * 5, -0.1, np.nan):
         with pytest.raises(ValueError, match="alpha"):
             residual_alpha(bad, 2)
+
+
+def test_insertion_residual_leaves_the_rim_arm_scripted():
+    env = gym.make("AVSI/InsertionResidual-v0", dilate=False, **ORACLE)
+    assert env.get_wrapper_attr("alpha").tolist() == [0.0] * 7 + list(np.float32(ARM_ALPHA))
+    env.close()
+
+
+def test_residual_observation_is_relative_to_the_rim_in_centimetres():
+    view = {name: np.arange(a, b) for name, (a, b) in OBS_LAYOUT.items()}
+    obs = np.zeros(OBS_DIM)
+    obs[view["rim_centre"]] = [0.01, 0.02, 0.05]
+    obs[view["psm2_position"]] = [0.013, 0.02, 0.06]
+    obs[view["psm2_quat"]] = [1.0, 0.0, 0.0, 0.0]
+    out = residual_observation(obs, np.full(14, 0.5))
+    np.testing.assert_allclose(out[view["psm2_position"]], [0.3, 0.0, 1.0])  # cm from the rim centre
+    np.testing.assert_allclose(out[view["rim_centre"]], [1.0, 2.0, 5.0])
+    np.testing.assert_array_equal(out[view["psm2_quat"]], [1.0, 0.0, 0.0, 0.0])  # unitless: unchanged
+    np.testing.assert_array_equal(out[OBS_DIM:], 0.5)
+    batch = residual_observation(np.stack([obs, obs]), np.zeros((2, 14)))
+    assert batch.shape == (2, OBS_DIM + 14)
+
+
+def test_slip_penalty_is_paid_once_when_the_rim_slips():
+    """PSM1 driven away from the vessel at full speed tears the rim out of its jaw."""
+    env = gym.make("AVSI/DilationResidual-v0", alpha=[1, 1, 1, 0, 0, 0, 0], **ORACLE)
+    obs, _ = env.reset(seed=SEED)
+    grasp = OBS_LAYOUT["grasp_point"]
+    outward = obs[grasp[0]:grasp[1]] / np.linalg.norm(obs[grasp[0]:grasp[1]])
+    slips, events = [], env.unwrapped.sim.events
+    for _ in range(400):
+        # Scripted until the rim is held, then away from the rim centre and up.
+        act = np.zeros(7, np.float32)
+        if env.unwrapped.sim.psm1_holding or events.psm1_slipped:
+            act[:3] = np.append(outward[:2], 1.0) - np.asarray(env.get_wrapper_attr("_base_action")[:3])
+        obs, _, terminated, truncated, info = env.step(act)
+        slips.append(info["reward_terms"]["slip"])
+        if terminated or truncated:
+            break
+    assert events.psm1_slipped, "the test should have torn the rim out of the jaw"
+    assert slips.count(-RewardWeights().slip) == 1 and sum(slips) == -RewardWeights().slip
+    env.close()
 
 
 @pytest.mark.parametrize("env_id", avsi_gym.RESIDUAL_ENV_IDS)

@@ -12,6 +12,7 @@ changes what success is: ``info["is_success"]`` stays the paper's test
 | `progress` | `w_progress * (phi(s') - phi(s))`, `phi` in [0, 1] (below)      | 5.0            |
 | `strain`   | `-w_strain * min(1, max(0, max edge strain - strain_limit)) * control_dt` | 2.0 per s |
 | `time`     | `-w_time * control_dt`                                          | 0.1 per s      |
+| `slip`     | `-w_slip` once, on the step the rim slips out of PSM1's jaw      | 5.0            |
 
 The progress potential ``phi`` depends on the task:
 
@@ -32,6 +33,13 @@ which behaviour is best (potential-based shaping, Ng et al. 1999, with gamma ~ 1
 The strain limit (1.2) lies above the 0.6-1.1 the scripted controller reaches
 (README), so the baseline's own motion is not penalised; the cap at 1 excess keeps
 single-vertex mesh artifacts (strains of 5-19, README) from swamping the signal.
+
+The slip term is there because the first residual trained without it learned
+to ease PSM1's pull until the rim slipped (a D): relaxing the rim lowers the
+strain and the time penalties, and losing the grasp cost nothing beyond the
+success it made less likely. A slip is the simulator's own event
+(``sim.events.psm1_slipped``: the grasp force exceeded the jaw's holding force),
+never the scripted release of the rim.
 """
 
 from __future__ import annotations
@@ -56,6 +64,8 @@ class RewardWeights:
     """Per second, per unit of wall strain above ``strain_limit`` (capped at 1)."""
     time: float = 0.1
     """Per simulated second the agent is in control."""
+    slip: float = 5.0
+    """Paid once, when the rim slips out of PSM1's jaw (a grasp lost by force, not released)."""
     strain_limit: float = 1.2
     """Engineering strain of a wall edge above which tearing risk is penalised."""
     insert_depth: float = 10.0 * MM
@@ -70,16 +80,17 @@ class RewardTerms:
     progress: float
     strain: float
     time: float
+    slip: float
     potential: float
     """The progress potential after the step (the next step's baseline)."""
 
     @property
     def total(self) -> float:
-        return self.success + self.progress + self.strain + self.time
+        return self.success + self.progress + self.strain + self.time + self.slip
 
     def as_dict(self) -> dict[str, float]:
-        return {"success": self.success, "progress": self.progress, "strain": self.strain,
-                "time": self.time, "total": self.total, "potential": self.potential}  # fmt: skip
+        return {"success": self.success, "progress": self.progress, "strain": self.strain, "time": self.time,
+                "slip": self.slip, "total": self.total, "potential": self.potential}  # fmt: skip
 
 
 def dilation_progress(env, largest: bool = False) -> float:
@@ -125,23 +136,42 @@ def strain_excess(env, weights: RewardWeights = RewardWeights()) -> float:
     return float(np.clip(peak_now - weights.strain_limit, 0.0, 1.0))
 
 
-def shaped_reward(
-    env, info: dict, terminated: bool, previous_potential: float, weights: RewardWeights = RewardWeights()
-) -> RewardTerms:
-    """The shaped reward of the step that just ended on ``env`` (an unwrapped AVSIEnv).
+class ShapedReward:
+    """The shaped reward of one episode: keeps the previous potential and whether
+    the rim had already slipped, so each step's terms are differences.
 
-    ``previous_potential`` is :func:`progress_potential` before the step (after
-    ``reset`` for the first one).
+    Call :meth:`reset` after the env's ``reset`` and :meth:`step` after each of its
+    steps, with ``env`` the unwrapped AVSIEnv.
     """
-    potential = progress_potential(env, weights)
-    dt = env.control_dt  # the agent's time; the env's retract-and-settle is not its doing
-    return RewardTerms(
-        success=weights.success if terminated and info.get("is_success") else 0.0,
-        progress=weights.progress * (potential - previous_potential),
-        strain=-weights.strain * strain_excess(env, weights) * dt,
-        time=-weights.time * dt,
-        potential=potential,
-    )
+
+    def __init__(self, weights: RewardWeights = RewardWeights()) -> None:
+        self.weights = weights
+        self.potential = 0.0
+        self.slipped = False
+
+    def reset(self, env) -> None:
+        self.potential = progress_potential(env, self.weights)
+        self.slipped = bool(env.sim.events.psm1_slipped)
+
+    def step(self, env, info: dict, terminated: bool) -> RewardTerms:
+        w = self.weights
+        if info.get("sim_unstable"):
+            # A diverged state has no meaningful pose or strain: no progress, no penalty
+            # beyond the lost success (the episode is truncated).
+            return RewardTerms(0.0, 0.0, 0.0, 0.0, 0.0, self.potential)
+        potential = progress_potential(env, w)
+        slipped_now = bool(env.sim.events.psm1_slipped) and not self.slipped
+        dt = env.control_dt  # the agent's time; the env's retract-and-settle is not its doing
+        terms = RewardTerms(
+            success=w.success if terminated and info.get("is_success") else 0.0,
+            progress=w.progress * (potential - self.potential),
+            strain=-w.strain * strain_excess(env, w) * dt,
+            time=-w.time * dt,
+            slip=-w.slip if slipped_now else 0.0,
+            potential=potential,
+        )
+        self.potential, self.slipped = potential, self.slipped or slipped_now
+        return terms
 
 
 __all__ = [
@@ -149,7 +179,7 @@ __all__ = [
     "RewardWeights",
     "dilation_progress",
     "insertion_progress",
+    "ShapedReward",
     "progress_potential",
-    "shaped_reward",
     "strain_excess",
 ]
