@@ -102,7 +102,7 @@ def row_key(row: dict[str, Any]) -> str:
 # --------------------------------------------------------------------------- outputs
 
 CSV_COLUMNS = (
-    "cell", "experiment", "vessel_angle_deg", "shunt_od_mm", "attempts", "successes",
+    "policy", "cell", "experiment", "vessel_angle_deg", "shunt_od_mm", "attempts", "successes",
     "success_rate", "success_ci95_lo", "success_ci95_hi", "avg_trial_time_s",
     "failures_D", "failures_S", "sim_unstable", "mean_peak_strain", "max_peak_strain", "seeds",
     "paper_successes", "paper_attempts", "paper_success_rate", "paper_avg_trial_time_s",
@@ -115,6 +115,7 @@ def _flat_row(row: dict[str, Any]) -> dict[str, Any]:
     paper = row.get("paper") or {}
     paper_fail = paper.get("failures", {})
     return {
+        "policy": row.get("policy", "scripted"),
         "cell": row_key(row),
         **{k: row[k] for k in ("experiment", "vessel_angle_deg", "shunt_od_mm", "attempts", "successes",
                                "success_rate", "avg_trial_time_s", "sim_unstable",
@@ -150,28 +151,71 @@ def _secs(t: float | None) -> str:
     return "–" if t is None else f"{t:.1f}"
 
 
+def policies_of(rows: list[dict[str, Any]]) -> list[str]:
+    """The policies the rows hold, in the order they were run."""
+    return list(dict.fromkeys(row.get("policy", "scripted") for row in rows))
+
+
+def _sim_pct(row: dict[str, Any]) -> str:
+    lo, hi = row["success_ci95"]
+    return f"{_pct(row['success_rate'])} ({100 * lo:.0f}–{100 * hi:.0f})"
+
+
+def _failures(row: dict[str, Any]) -> str:
+    return f"{row['failures']['D']}/{row['failures']['S']}"
+
+
+def _paper_failures(paper: dict[str, Any]) -> str:
+    pf = paper.get("failures")
+    return f"{pf['D']}/{pf['S']}" if pf else "–"
+
+
+def _cell_columns(row: dict[str, Any]) -> list[str]:
+    return [EXPERIMENT_LABELS.get(row["experiment"], row["experiment"]), f"{row['vessel_angle_deg']:g}", f"{row['shunt_od_mm']:g}"]
+
+
 def markdown_table(rows: list[dict[str, Any]]) -> str:
-    """The rows as a Markdown table laid out like the paper's Table I."""
+    """The rows as a Markdown table laid out like the paper's Table I; with rows of
+    several policies, one table with the policies side by side."""
+    policies = policies_of(rows)
+    if len(policies) > 1:
+        return _comparison_table(rows, policies)
     header = ("| experiment | angle (deg) | shunt OD (mm) | sim successes | sim % (95% CI) | paper % "
               "| sim avg time (s) | paper avg time (s) | sim D/S | paper D/S |")  # fmt: skip
     lines = [header, "|" + "---|" * 10]
     for row in rows:
         paper = row.get("paper") or {}
-        lo, hi = row["success_ci95"]
-        sim_pct = f"{_pct(row['success_rate'])} ({100 * lo:.0f}–{100 * hi:.0f})"
-        pf = paper.get("failures")
         cells = [
-            EXPERIMENT_LABELS.get(row["experiment"], row["experiment"]),
-            f"{row['vessel_angle_deg']:g}",
-            f"{row['shunt_od_mm']:g}",
+            *_cell_columns(row),
             f"{row['successes']}/{row['attempts']}",
-            sim_pct,
+            _sim_pct(row),
             _pct(paper.get("success_rate")),
             _secs(row["avg_trial_time_s"]),
             _secs(paper.get("avg_trial_time_s")),
-            f"{row['failures']['D']}/{row['failures']['S']}",
-            f"{pf['D']}/{pf['S']}" if pf else "–",
+            _failures(row),
+            _paper_failures(paper),
         ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _comparison_table(rows: list[dict[str, Any]], policies: list[str]) -> str:
+    """Success % (95% CI), mean trial time and D/S of each policy, then the paper's."""
+    by_policy = {p: {row_key(r): r for r in rows if r.get("policy", "scripted") == p} for p in policies}
+    keys = list(dict.fromkeys(row_key(r) for r in rows))
+    header = ["experiment", "angle (deg)", "shunt OD (mm)"]
+    header += [f"{p} % (95% CI)" for p in policies] + ["paper %"]
+    header += [f"{p} time (s)" for p in policies] + ["paper time (s)"]
+    header += [f"{p} D/S" for p in policies] + ["paper D/S"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for key in keys:
+        present = [by_policy[p].get(key) for p in policies]
+        first = next(r for r in present if r is not None)
+        paper = first.get("paper") or {}
+        cells = _cell_columns(first)
+        cells += [_sim_pct(r) if r else "–" for r in present] + [_pct(paper.get("success_rate"))]
+        cells += [_secs(r["avg_trial_time_s"]) if r else "–" for r in present] + [_secs(paper.get("avg_trial_time_s"))]
+        cells += [_failures(r) if r else "–" for r in present] + [_paper_failures(paper)]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -180,33 +224,38 @@ _SHORT_LABELS = {"no_dilation": "no dil.", "dilation_only": "dil. only", "dilati
 
 
 def write_png(rows: list[dict[str, Any]], path: Path) -> None:
-    """Grouped bars: simulated (with 95% Wilson CI) vs paper success rate per cell."""
+    """Grouped bars per cell: each policy's simulated success rate (with its 95%
+    Wilson CI) beside the paper's."""
     import matplotlib  # lazy: keeps worker processes and --help fast
 
     matplotlib.use("Agg")  # no screen on CI or the training machines
     import matplotlib.pyplot as plt
 
-    n = len(rows)
-    xs = list(range(n))
-    width = 0.38
-    sim = [100 * (r["success_rate"] or 0.0) for r in rows]
-    # Clamped at 0: the Wilson bounds can sit a rounding error inside the rate.
-    err_lo = [max(0.0, s - 100 * r["success_ci95"][0]) for s, r in zip(sim, rows)]
-    err_hi = [max(0.0, 100 * r["success_ci95"][1] - s) for s, r in zip(sim, rows)]
-    paper = [100 * ((r.get("paper") or {}).get("success_rate") or 0.0) for r in rows]
-    labels = [f"{_SHORT_LABELS.get(r['experiment'], r['experiment'])}\n"
-              f"{r['vessel_angle_deg']:g}°, {r['shunt_od_mm']:g} mm" for r in rows]  # fmt: skip
-
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * n + 2), 4.5))
-    ax.bar([x - width / 2 for x in xs], sim, width, yerr=[err_lo, err_hi], capsize=3,
-           label="simulation (95% CI)", color="tab:blue")  # fmt: skip
-    ax.bar([x + width / 2 for x in xs], paper, width, label="paper (dVRK, n=20)", color="tab:orange")
-    ax.set_xticks(xs, labels, fontsize=8)
+    policies = policies_of(rows)
+    keys = list(dict.fromkeys(row_key(r) for r in rows))
+    first = {row_key(r): r for r in reversed(rows)}
+    n, groups = len(keys), len(policies) + 1
+    width = 0.8 / groups
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.45 * n * groups + 2), 4.5))
+    for g, policy in enumerate(policies):
+        mine = {row_key(r): r for r in rows if r.get("policy", "scripted") == policy}
+        xs = [i + (g - (groups - 1) / 2) * width for i, k in enumerate(keys) if k in mine]
+        sim = [100 * (mine[k]["success_rate"] or 0.0) for k in keys if k in mine]
+        ci = [mine[k]["success_ci95"] for k in keys if k in mine]
+        # Clamped at 0: the Wilson bounds can sit a rounding error inside the rate.
+        err = [[max(0.0, s - 100 * lo) for s, (lo, _) in zip(sim, ci)], [max(0.0, 100 * hi - s) for s, (_, hi) in zip(sim, ci)]]
+        label = "simulation (95% CI)" if len(policies) == 1 else f"{policy} (95% CI)"
+        ax.bar(xs, sim, width, yerr=err, capsize=3, label=label)
+    paper = [100 * ((first[k].get("paper") or {}).get("success_rate") or 0.0) for k in keys]
+    ax.bar([i + (groups - 1) / 2 * width for i in range(n)], paper, width, label="paper (dVRK, n=20)", color="tab:gray")
+    labels = [f"{_SHORT_LABELS.get(first[k]['experiment'], first[k]['experiment'])}\n"
+              f"{first[k]['vessel_angle_deg']:g}°, {first[k]['shunt_od_mm']:g} mm" for k in keys]  # fmt: skip
+    ax.set_xticks(range(n), labels, fontsize=8)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 110)
     ax.set_title("Table I: shunt insertion success, simulation vs paper", pad=24)
     # Above the axes: inside, it would hide bars at 0% or 100%.
-    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=2, fontsize=8, frameon=False)
+    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=groups, fontsize=8, frameon=False)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -326,7 +375,7 @@ def run_table1(
     ok = 0
     # closing(): stop the pool as soon as we leave, not when the traceback is freed.
     stream = _iter_results(tasks, workers, policy, perception, trial_fn)
-    bar = tqdm(total=len(tasks), desc="table1", unit="trial", disable=not progress)
+    bar = tqdm(total=len(tasks), desc=f"table1 {policy}", unit="trial", disable=not progress)
     with closing(stream), bar:
         for done, (k, res) in enumerate(stream, 1):
             results[k] = res
@@ -337,7 +386,7 @@ def run_table1(
     for (cell, _, _), res in zip(tasks, results):
         by_cell[cell].append(res)
     order = [c for c in TABLE1_CELLS if c in by_cell] + [c for c in by_cell if c not in TABLE1_CELLS]
-    return [summarize(c, by_cell[c]) for c in order]
+    return [{**summarize(c, by_cell[c]), "policy": policy} for c in order]
 
 
 # --------------------------------------------------------------------------- command line
@@ -392,9 +441,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--cells", type=cells_arg, default=list(TABLE1_CELLS),
                         help="comma-separated cell keys or prefixes, e.g. dilation_screw or "
                              "dilation_screw/30deg/14mm (default: all)")  # fmt: skip
-    parser.add_argument("--policy", default="scripted", help="'scripted' or a path to a trained model")
+    parser.add_argument("--policy", action="append", default=None,
+                        help="'scripted' (default), 'residual' (the shipped model) or a path to a trained "
+                             "model; repeat it to run several on the same seeds, side by side")  # fmt: skip
     parser.add_argument("--perception", default="unet", choices=("unet", "unet-gray", "oracle"),
                         help="how the rim is perceived (default: unet, the paper's pipeline)")  # fmt: skip
+    parser.add_argument("--reuse", type=Path, default=None, metavar="TABLE1_JSON",
+                        help="take the rows of policies already in this table1.json (same trials, seed, "
+                             "perception) instead of running them again, e.g. the scripted baseline")  # fmt: skip
     parser.add_argument("--out", type=Path, default=Path("results"), help="output folder (default: results/)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
@@ -417,6 +471,7 @@ def run_config(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
         "cells": [c.key for c in args.cells],
         "policy": args.policy,
         "perception": args.perception,
+        "reuse": str(args.reuse) if args.reuse else None,
         "out": str(args.out),
         "versions": {d: _version(d) for d in ("avsi-gym", "mujoco", "gymnasium", "numpy")},
         "python": platform.python_version(),
@@ -425,14 +480,64 @@ def run_config(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
     }
 
 
+def reusable_rows(path: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
+    """The rows of ``path`` (a table1.json) for ``args``' policies and cells.
+
+    Raises ValueError when the file was made with other trials, seed or perception,
+    since its rows would not be the same trials.
+    """
+    try:
+        data = json.loads(Path(path).read_text())
+        rows, config = data["rows"], data["config"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"--reuse {path}: not a table1.json written by avsi-eval table1 ({exc})") from None
+    for key in ("trials", "seed", "perception"):
+        if config.get(key) != getattr(args, key):
+            raise ValueError(f"--reuse {path}: it was run with {key}={config.get(key)!r}, this run asks for {getattr(args, key)!r}")
+    wanted = {c.key for c in args.cells}
+    return [r for r in rows if r.get("policy", "scripted") in args.policy and row_key(r) in wanted]
+
+
+def check_policy(policy: str, cell: Cell) -> None:
+    """Load ``policy`` once here, so a missing or unusable model fails before any trial runs."""
+    from eval.trial import make_env, make_policy
+
+    env = make_env(cell, perception="oracle")
+    try:
+        make_policy(policy, env, cell.experiment)
+    finally:
+        env.close()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``avsi-eval table1``: run, write outputs, print the Markdown table."""
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    args.policy = list(dict.fromkeys(args.policy or ["scripted"]))
     config = run_config(args, argv)
     try:
-        rows = run_table1(args.cells, args.trials, args.seed, args.workers, args.policy,
-                          args.perception, progress=not args.no_progress)  # fmt: skip
+        reused = reusable_rows(args.reuse, args) if args.reuse else []
+    except ValueError as exc:
+        print(f"avsi-eval table1: error: {exc}", file=sys.stderr)
+        return 2
+    done = {(r.get("policy", "scripted"), row_key(r)) for r in reused}
+    for policy in args.policy:
+        if policy != "scripted":
+            from policies.loading import PolicyLoadError
+
+            try:
+                check_policy(policy, args.cells[0])
+            except (FileNotFoundError, PolicyLoadError) as exc:
+                print(f"avsi-eval table1: error: {exc}", file=sys.stderr)
+                return 2
+    try:
+        rows = []
+        for policy in args.policy:
+            todo = [c for c in args.cells if (policy, c.key) not in done]
+            ran = run_table1(todo, args.trials, args.seed, args.workers, policy, args.perception,
+                             progress=not args.no_progress) if todo else []  # fmt: skip
+            mine = {row_key(r): r for r in [*reused, *ran] if r.get("policy", "scripted") == policy}
+            rows += [mine[c.key] for c in args.cells]
     except KeyboardInterrupt:
         print("\ninterrupted: pending trials cancelled, nothing written", file=sys.stderr)
         return 130

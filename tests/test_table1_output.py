@@ -247,7 +247,7 @@ def test_main_end_to_end_with_fake_run_trial(
     data = json.loads((out / "table1.json").read_text())
     assert [r["shunt_od_mm"] for r in data["rows"]] == [8, 14]
     config = data["config"]
-    assert config["trials"] == 2 and config["seed"] == 3 and config["policy"] == "scripted"
+    assert config["trials"] == 2 and config["seed"] == 3 and config["policy"] == ["scripted"]
     assert config["cells"] == ["dilation_screw/0deg/8mm", "dilation_screw/0deg/14mm"]
     assert {"mujoco", "gymnasium", "numpy"} <= set(config["versions"]) and config["timestamp"]
 
@@ -260,3 +260,61 @@ def test_main_ctrl_c_exits_cleanly(tmp_path: Path, monkeypatch: pytest.MonkeyPat
     code = table1.main(["--trials", "1", "--workers", "1", "--out", str(tmp_path), "--no-progress"])
     assert code == 130
     assert not (tmp_path / "table1.json").exists()
+
+
+def test_two_policies_run_on_the_same_seeds_side_by_side(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    def trial(cell: Cell, seed: int, policy: str, perception: str) -> TrialResult:
+        # The "better" policy never fails; the scripted one as fake_trial.
+        return fake_trial(cell, seed, policy, perception) if policy == "scripted" else result(cell, seed, None)
+
+    monkeypatch.setattr(eval.trial, "run_trial", trial, raising=False)
+    monkeypatch.setattr(table1, "check_policy", lambda policy, cell: None)
+    out = tmp_path / "res"
+    code = table1.main(["--trials", "4", "--workers", "1", "--cells", "dilation_screw/0deg", "--out", str(out),
+                        "--no-progress", "--policy", "scripted", "--policy", "better.zip"])  # fmt: skip
+    assert code == 0
+    table = capsys.readouterr().out
+    assert "| scripted % (95% CI) | better.zip % (95% CI) | paper % |" in table
+    data = json.loads((out / "table1.json").read_text())
+    scripted_14 = data["rows"][1]
+    assert scripted_14["successes"] == sum(seed % 2 == 0 for seed in scripted_14["seeds"])
+    assert f"| Dilation + screw | 0 | 14 | {table1._sim_pct(scripted_14)} | 100% (51–100) |" in table
+    assert [(r["policy"], r["shunt_od_mm"]) for r in data["rows"]] == [
+        ("scripted", 8), ("scripted", 14), ("better.zip", 8), ("better.zip", 14)]  # fmt: skip
+    # Same seeds for both policies, so cells compare trial by trial.
+    assert data["rows"][1]["seeds"] == data["rows"][3]["seeds"]
+    assert (out / "table1.csv").read_text().splitlines()[0].startswith("policy,cell,")
+    assert (out / "table1.png").stat().st_size > 0
+
+
+def test_missing_policy_file_fails_before_any_trial(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code = table1.main(["--trials", "1", "--workers", "1", "--out", str(tmp_path), "--no-progress",
+                        "--policy", str(tmp_path / "nope.zip")])  # fmt: skip
+    assert code == 2
+    assert "policy file not found" in capsys.readouterr().err
+    assert not (tmp_path / "table1.json").exists()
+
+
+def test_reuse_takes_a_policys_rows_from_an_earlier_table(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[str] = []
+
+    def trial(cell: Cell, seed: int, policy: str, perception: str) -> TrialResult:
+        calls.append(policy)
+        return fake_trial(cell, seed, policy, perception)
+
+    monkeypatch.setattr(eval.trial, "run_trial", trial, raising=False)
+    monkeypatch.setattr(table1, "check_policy", lambda policy, cell: None)
+    common = ["--trials", "2", "--workers", "1", "--cells", "dilation_screw/0deg", "--no-progress"]
+    assert table1.main([*common, "--out", str(tmp_path / "a")]) == 0
+    first = json.loads((tmp_path / "a" / "table1.json").read_text())["rows"]
+    calls.clear()
+    assert table1.main([*common, "--out", str(tmp_path / "b"), "--policy", "scripted", "--policy", "new.zip",
+                        "--reuse", str(tmp_path / "a" / "table1.json")]) == 0  # fmt: skip
+    assert calls == ["new.zip"] * 4  # scripted was not run again
+    rows = json.loads((tmp_path / "b" / "table1.json").read_text())["rows"]
+    assert rows[:2] == first and [r["policy"] for r in rows[2:]] == ["new.zip"] * 2
+    # A table of other trials cannot stand in for this one.
+    assert table1.main([*common, "--seed", "9", "--out", str(tmp_path / "c"),
+                        "--reuse", str(tmp_path / "a" / "table1.json")]) == 2  # fmt: skip
