@@ -2,6 +2,7 @@
 # Create .venv and install avsi-gym into it, editable, with the test extras.
 # Idempotent: reruns reuse the venv and skip pip when pyproject.toml and
 # constraints.txt are unchanged since the last successful install (FORCE=1 reinstalls).
+# Then links ROS 1 from Debian into it (scripts/install_ros.sh; itself idempotent).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -17,9 +18,15 @@ fi
 want="$(cat pyproject.toml constraints.txt | sha256sum | cut -d' ' -f1)"
 if [[ "${FORCE:-0}" != 1 && -f "$STAMP" && "$(cat "$STAMP")" == "$want" ]]; then
     echo "setup.sh: $VENV is up to date"
-    exit 0
+else
+    # Hide Debian's dist-packages (ROS, linked below) from pip while it resolves,
+    # so that every dependency is installed into the venv itself.
+    SITE="$("$VENV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
+    rm -f "$SITE/avsi-ros1-debian.pth"
+    "$VENV/bin/python" -m pip install --upgrade pip
+    "$VENV/bin/python" -m pip install -c constraints.txt -e '.[test]'
+    echo "$want" > "$STAMP"
 fi
 
-"$VENV/bin/python" -m pip install --upgrade pip
-"$VENV/bin/python" -m pip install -c constraints.txt -e '.[test]'
-echo "$want" > "$STAMP"
+# ROS 1 from Debian for avsi_gym.dvrk and its tests (skips with a message where it cannot).
+bash scripts/install_ros.sh "$VENV"

@@ -1,0 +1,264 @@
+"""``dvrk.yaml``: the calibration, limits and topics of one dVRK set-up, validated on load.
+
+A typo in a safety limit must not silently fall back to a default, and a file
+written in millimetres must not drive an arm 1000 times too far. So every key
+is checked against the schema (unknown keys are errors), every number against
+its unit's plausible range, every transform for rigidity, and each message
+names the file and the field: ``dvrk.yaml: arms.psm1.workspace.min: ...``.
+
+All values are SI: metres, radians, seconds. Transforms are named by their
+frames: ``T_cam_psm1`` is PSM1's base frame in the camera frame
+(``p_cam = T_cam_psm1 @ p_psm1``). Workspace boxes are in each arm's base frame,
+the frame of its ``measured_cp`` and of every command sent to it.
+``avsi_gym/dvrk/dvrk.example.yaml`` documents every field.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+import yaml
+
+from avsi_gym.dvrk.arm import RIGID_TOLERANCE
+from avsi_gym.dvrk.crtk_ros1 import CP_TYPES, CrtkTopics
+from avsi_gym.dvrk.safety import ArmLimits
+
+EXAMPLE = Path(__file__).with_name("dvrk.example.yaml")
+ARM_NAMES = ("psm1", "psm2")
+CAMERA_BACKENDS: dict[str, tuple[str, ...]] = {
+    "ros": ("rgb_topic", "depth_topic", "camera_info_topic", "depth_scale_m", "timeout_s"),
+    "realsense": ("serial", "width", "height", "fps"),
+    "zivid": ("settings_file",),
+    "replay": ("path",),
+}
+"""Camera backends and the options each one takes."""
+MAX_TRANSLATION_M = 2.0
+"""No dVRK workspace or camera sits further than this from an arm's base: a
+larger number is millimetres."""
+_TOPIC_KEYS = tuple(n for n in CrtkTopics.field_names() if n not in ("namespace", "cp_type"))
+
+
+class ConfigError(ValueError):
+    """A bad ``dvrk.yaml``; the message names the file and the field."""
+
+
+@dataclass(frozen=True, eq=False)
+class ArmConfig:
+    name: str
+    topics: CrtkTopics
+    limits: ArmLimits
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    backend: str
+    options: dict[str, Any]
+
+
+@dataclass(frozen=True, eq=False)
+class DvrkConfig:
+    """A validated ``dvrk.yaml``."""
+
+    path: Path | None
+    master_uri: str | None  # None: $ROS_MASTER_URI
+    connect_timeout_s: float
+    rate_hz: float
+    stale_after_s: float
+    arms: dict[str, ArmConfig]
+    T_cam_arm: dict[str, np.ndarray]  # arm name -> T_cam_<arm> (4, 4)
+    camera: CameraConfig
+    fixed_points_cam: np.ndarray  # (2, 3) holders' grip points, camera frame, m
+
+    @property
+    def control_period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    def limits(self) -> dict[str, ArmLimits]:
+        return {name: arm.limits for name, arm in self.arms.items()}
+
+
+def load_config(path: str | Path) -> DvrkConfig:
+    """Read and validate ``path``; :class:`ConfigError` naming the first bad field."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such file (start from {EXAMPLE})")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    return parse_config(data, source=str(path), path=path)
+
+
+def parse_config(data: Any, source: str = "dvrk.yaml", path: Path | None = None) -> DvrkConfig:
+    """Validate an already-parsed document (what :func:`load_config` reads)."""
+    root = _Node(data, source, "")
+    root.keys(required=("arms", "calibration", "camera", "fixed_points"), optional=("ros", "control"))
+    ros = root.child("ros", {})
+    ros.keys(optional=("master_uri", "connect_timeout_s"))
+    control = root.child("control", {})
+    control.keys(optional=("rate_hz", "stale_after_s"))
+    rate_hz = control.number("rate_hz", 10.0, low=0.1, high=200.0, unit="Hz")
+    arms_node = root.child("arms")
+    arms_node.keys(optional=ARM_NAMES)
+    if not arms_node.value:
+        arms_node.fail(f"name at least one arm ({', '.join(ARM_NAMES)})")
+    arms = {name: _arm(arms_node.child(name), name) for name in arms_node.value}
+    calibration = root.child("calibration")
+    calibration.keys(required=tuple(f"T_cam_{name}" for name in arms))
+    return DvrkConfig(
+        path=path,
+        master_uri=ros.string("master_uri", None),
+        connect_timeout_s=ros.number("connect_timeout_s", 5.0, low=0.1, high=120.0, unit="s"),
+        rate_hz=rate_hz,
+        stale_after_s=control.number("stale_after_s", 0.05, low=0.005, high=1.0, unit="s"),
+        arms=arms,
+        T_cam_arm={name: calibration.transform(f"T_cam_{name}") for name in arms},
+        camera=_camera(root.child("camera")),
+        fixed_points_cam=_fixed_points(root.child("fixed_points")),
+    )
+
+
+def _arm(node: _Node, name: str) -> ArmConfig:
+    limit_keys = ("max_step_m", "max_step_rad", "max_speed_m_s", "max_angular_speed_rad_s", "jaw_min_rad", "jaw_max_rad")
+    node.keys(required=("namespace", "workspace"), optional=("cp_type", "topics", *limit_keys))
+    namespace = node.string("namespace")
+    if not namespace.startswith("/"):
+        node.fail(f"must be absolute (start with '/'), got {namespace!r}", "namespace")
+    cp_type = node.string("cp_type", "PoseStamped")
+    if cp_type not in CP_TYPES:
+        node.fail(f"must be one of {', '.join(CP_TYPES)}, got {cp_type!r}", "cp_type")
+    topics_node = node.child("topics", {})
+    topics_node.keys(optional=_TOPIC_KEYS)
+    overrides = {key: topics_node.string(key, None) for key in topics_node.value}
+    workspace = node.child("workspace")
+    workspace.keys(required=("min", "max"))
+    lo, hi = workspace.vector("min", 3, max_abs=MAX_TRANSLATION_M), workspace.vector("max", 3, max_abs=MAX_TRANSLATION_M)
+    if not (lo < hi).all():
+        workspace.fail(f"min must be below max on every axis, got min {lo.tolist()}, max {hi.tolist()}")
+    jaw_min = node.number("jaw_min_rad", math.radians(-20.0), low=-math.pi / 2, high=math.pi / 2, unit="rad")
+    jaw_max = node.number("jaw_max_rad", math.radians(60.0), low=-math.pi / 2, high=math.pi / 2, unit="rad")
+    if not jaw_min < jaw_max:
+        node.fail(f"must be above jaw_min_rad ({jaw_min:.3f}), got {jaw_max:.3f}", "jaw_max_rad")
+    limits = ArmLimits(
+        workspace_min=lo,
+        workspace_max=hi,
+        max_step_m=node.number("max_step_m", 0.005, low=1e-4, high=0.05, unit="m"),
+        max_step_rad=node.number("max_step_rad", math.radians(10.0), low=1e-3, high=0.5, unit="rad"),
+        max_speed_m_s=node.number("max_speed_m_s", 0.05, low=1e-3, high=0.2, unit="m/s"),
+        max_angular_speed_rad_s=node.number("max_angular_speed_rad_s", 1.0, low=1e-3, high=3.0, unit="rad/s"),
+        jaw_min_rad=jaw_min,
+        jaw_max_rad=jaw_max,
+    )
+    return ArmConfig(name, CrtkTopics(namespace=namespace, cp_type=cp_type, **overrides), limits)
+
+
+def _camera(node: _Node) -> CameraConfig:
+    backend = node.string("backend")
+    if backend not in CAMERA_BACKENDS:
+        node.fail(f"must be one of {', '.join(CAMERA_BACKENDS)}, got {backend!r}", "backend")
+    node.keys(required=("backend",), optional=CAMERA_BACKENDS[backend])
+    return CameraConfig(backend, {k: v for k, v in node.value.items() if k != "backend"})
+
+
+def _fixed_points(node: _Node) -> np.ndarray:
+    node.keys(required=("mode", "positions_cam"))
+    mode = node.string("mode")
+    if mode != "fixed":
+        node.fail(f"only 'fixed' (measured positions_cam) is supported so far, got {mode!r}", "mode")
+    points = np.stack([node.vector(f"positions_cam[{i}]", 3, value=v, max_abs=MAX_TRANSLATION_M) for i, v in enumerate(node.list("positions_cam", 2))])
+    if np.linalg.norm(points[0] - points[1]) < 1e-3:
+        node.fail("the two fixed points coincide", "positions_cam")
+    return points
+
+
+class _Node:
+    """One mapping of the document and its dotted path, for messages that name the field."""
+
+    def __init__(self, value: Any, source: str, path: str) -> None:
+        self.value, self.source, self.path = value, source, path
+        if not isinstance(value, Mapping):
+            self.fail(f"must be a mapping, got {type(value).__name__}")
+
+    def fail(self, message: str, key: str | None = None) -> NoReturn:
+        where = ".".join(p for p in (self.path, key) if p) or "(top level)"
+        raise ConfigError(f"{self.source}: {where}: {message}")
+
+    def keys(self, required: tuple[str, ...] = (), optional: tuple[str, ...] = ()) -> None:
+        for key in required:
+            if key not in self.value:
+                self.fail(f"missing (required: {', '.join(required)})", key)
+        known = (*required, *optional)
+        for key in self.value:
+            if key not in known:
+                self.fail(f"unknown key (known: {', '.join(known)})", str(key))
+
+    def child(self, key: str, default: Any = None) -> _Node:
+        value = self.value.get(key, default)
+        path = f"{self.path}.{key}" if self.path else key
+        return _Node(value, self.source, path)
+
+    def string(self, key: str, default: Any = ...) -> Any:
+        value = self._get(key, default)
+        if value is not None and not isinstance(value, str):
+            self.fail(f"must be a string, got {value!r}", key)
+        return value
+
+    def number(self, key: str, default: float, low: float, high: float, unit: str) -> float:
+        value = self._get(key, default)
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            self.fail(f"must be a finite number ({unit}), got {value!r}", key)
+        if not low <= value <= high:
+            self.fail(f"{value!r} {unit} is outside the plausible range [{low:g}, {high:g}] {unit} (SI units?)", key)
+        return float(value)
+
+    def list(self, key: str, n: int) -> list:
+        value = self._get(key, ...)
+        if not isinstance(value, list) or len(value) != n:
+            self.fail(f"must be a list of {n} entries, got {value!r}", key)
+        return value
+
+    def vector(self, key: str, n: int, value: Any = ..., max_abs: float = math.inf) -> np.ndarray:
+        if value is ...:
+            value = self._get(key, ...)
+        if not isinstance(value, list) or len(value) != n or not all(_is_number(v) for v in value):
+            self.fail(f"must be a list of {n} numbers (m), got {value!r}", key)
+        v = np.asarray(value, dtype=np.float64)
+        if np.abs(v).max() > max_abs:
+            self.fail(f"{value} has entries beyond {max_abs:g} m: millimetres? pass metres", key)
+        return v
+
+    def transform(self, key: str) -> np.ndarray:
+        value = self._get(key, ...)
+        rows_ok = isinstance(value, list) and len(value) == 4 and all(isinstance(r, list) and len(r) == 4 for r in value)
+        if not rows_ok or not all(_is_number(x) for r in value for x in r):
+            self.fail("must be a 4x4 list of lists of numbers (a homogeneous transform, metres)", key)
+        T = np.asarray(value, dtype=np.float64)
+        if not np.allclose(T[3], [0, 0, 0, 1], rtol=0.0, atol=RIGID_TOLERANCE):
+            self.fail(f"last row must be [0, 0, 0, 1], got {T[3].tolist()}", key)
+        R = T[:3, :3]
+        err = float(np.abs(R.T @ R - np.eye(3)).max())
+        if err > RIGID_TOLERANCE:
+            self.fail(f"rotation is not orthonormal (max |R^T R - I| = {err:.2e}); give at least 6 decimals", key)
+        if np.linalg.det(R) < 0:
+            self.fail("rotation has det -1 (a reflection)", key)
+        if np.linalg.norm(T[:3, 3]) > MAX_TRANSLATION_M:
+            self.fail(f"translation {T[:3, 3].tolist()} is beyond {MAX_TRANSLATION_M:g} m: millimetres? pass metres", key)
+        U, _, Vt = np.linalg.svd(R)  # snap a rounded rotation
+        T[:3, :3] = U @ Vt
+        return T
+
+    def _get(self, key: str, default: Any) -> Any:
+        if key in self.value:
+            return self.value[key]
+        if default is ...:
+            self.fail("missing", key)
+        return default
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)

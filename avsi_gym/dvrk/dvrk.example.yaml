@@ -1,0 +1,71 @@
+# dvrk.yaml: the calibration, limits and topics of one dVRK set-up for avsi-dvrk.
+# SI units throughout: metres, radians, seconds. Every key is checked on load;
+# an unknown or misspelt key is an error, never ignored. Copy this file and
+# replace every number with your own set-up's measurements.
+
+ros:
+  master_uri: null            # null: use $ROS_MASTER_URI (e.g. http://127.0.0.1:11311)
+  connect_timeout_s: 5.0      # give up on the master and on each arm after this long
+
+control:
+  rate_hz: 10.0               # policy -> safety -> arms rate
+  stale_after_s: 0.05         # refuse every command when an arm's measured_cp is older (5 periods at 100 Hz)
+
+arms:
+  psm1:                       # holds and dilates the rim
+    namespace: /PSM1          # CRTK namespace of dVRK 2.x
+    cp_type: PoseStamped      # TransformStamped for dVRK releases before 2.2
+    topics: {}                # renames, relative to namespace unless absolute, e.g.
+                              #   {measured_cp: position_cartesian_current, hold: null}
+                              # keys: measured_cp setpoint_cp operating_state state_command move_cp
+                              #   servo_cp jaw_measured_js jaw_move_jp jaw_servo_jp hold
+                              #   operating_state_type string_stamped_type
+    workspace:                # box of the tool tip in PSM1's base frame (its measured_cp frame), m
+      min: [-0.08, -0.08, -0.20]
+      max: [0.08, 0.08, -0.03]
+    max_step_m: 0.005         # no command further than this from the measured tip
+    max_step_rad: 0.17        # ... nor rotated more than this (10 deg)
+    max_speed_m_s: 0.05       # between consecutive commands (the envs move at 0.025 m/s)
+    max_angular_speed_rad_s: 1.0
+    jaw_min_rad: -0.349       # -20 deg: dvrk_python's closed (squeezing) jaw
+    jaw_max_rad: 1.047        # 60 deg: dvrk_python's open jaw
+  psm2:                       # inserts the shunt
+    namespace: /PSM2
+    cp_type: PoseStamped
+    workspace:
+      min: [-0.08, -0.08, -0.20]
+      max: [0.08, 0.08, -0.03]
+    max_step_m: 0.005
+    max_step_rad: 0.17
+    max_speed_m_s: 0.05
+    max_angular_speed_rad_s: 1.0
+    jaw_min_rad: -0.349
+    jaw_max_rad: 1.047
+
+calibration:
+  # Each arm's base frame in the camera frame (OpenCV axes: x right, y down,
+  # z forward): p_cam = T_cam_psm1 @ p_psm1. From a hand-eye calibration.
+  T_cam_psm1:
+    - [1.0, 0.0, 0.0, 0.10]
+    - [0.0, 1.0, 0.0, 0.00]
+    - [0.0, 0.0, 1.0, 0.55]
+    - [0.0, 0.0, 0.0, 1.0]
+  T_cam_psm2:
+    - [1.0, 0.0, 0.0, -0.10]
+    - [0.0, 1.0, 0.0, 0.00]
+    - [0.0, 0.0, 1.0, 0.55]
+    - [0.0, 0.0, 0.0, 1.0]
+
+camera:
+  backend: ros                # ros | realsense | zivid | replay
+  rgb_topic: /camera/color/image_raw
+  depth_topic: /camera/aligned_depth_to_color/image_raw
+  camera_info_topic: /camera/color/camera_info
+  depth_scale_m: 0.001        # metres per depth unit of a 16UC1 image (1 mm); ignored for 32FC1
+  timeout_s: 2.0
+
+fixed_points:
+  mode: fixed                 # the holders' grip points, measured once (detection: not yet)
+  positions_cam:              # camera frame, m
+    - [-0.012, 0.004, 0.50]
+    - [0.012, 0.004, 0.50]

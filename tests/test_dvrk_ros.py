@@ -1,0 +1,447 @@
+"""The CRTK client against real ROS 1: a real rosmaster, fake PSM nodes in their own processes.
+
+Each test module run starts ``rosmaster --core`` on 127.0.0.1 on a free port;
+fake PSMs are ``python -m avsi_gym.dvrk.fake_psm`` subprocesses, each under its
+own namespace so that one test's node never talks to another's client; every
+process is killed at teardown. This process's own ROS node (the client) can
+talk to one master only, for its whole life (rospy's rule), hence one master
+per module.
+
+Skipped only when rospy cannot be imported (``bash scripts/install_ros.sh``).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+try:
+    import rospy  # noqa: F401
+except ImportError as exc:
+    pytest.skip(f"ROS 1 cannot be imported ({exc}); 'bash scripts/install_ros.sh' installs it", allow_module_level=True)
+
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from avsi_gym.dvrk.arm import ArmTimeout, rotation_exp
+from avsi_gym.dvrk.crtk_ros1 import CrtkArm, CrtkTopics, MasterUnreachable, init_node, msg_to_pose, wait_for_master
+from avsi_gym.dvrk.safety import ArmLimits, SafetyLayer, SafetyViolation
+
+REPO = Path(__file__).resolve().parents[1]
+HOST = "127.0.0.1"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind((HOST, 0))
+        return s.getsockname()[1]
+
+
+def kill(proc: subprocess.Popen) -> None:
+    """SIGKILL the process group (rosmaster forks nothing, but be sure) and reap it."""
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    proc.wait(timeout=10)
+
+
+class Ros:
+    """The module's master, its environment, and the processes a test started."""
+
+    def __init__(self, uri: str, env: dict[str, str]) -> None:
+        self.uri, self.env = uri, env
+        self.procs: list[subprocess.Popen] = []
+        self._n = 0
+
+    def namespace(self, arm: str = "PSM1") -> str:
+        self._n += 1
+        return f"/t{self._n}/{arm}"
+
+    def fake_psm(self, namespace: str, *args: str) -> subprocess.Popen:
+        """Start a fake PSM and return once it serves its topics (its output goes to a log file)."""
+        log = Path(self.env["ROS_HOME"]) / f"fake{namespace.replace('/', '_')}.log"
+        with open(log, "w") as out:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "avsi_gym.dvrk.fake_psm", "--ns", namespace, *args],
+                env=self.env,
+                cwd=REPO,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+        self.procs.append(proc)
+        deadline = time.monotonic() + 60.0
+        while "serving" not in log.read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, f"fake_psm did not start:\n{log.read_text()}"
+            time.sleep(0.05)
+        return proc
+
+    def kill_all(self) -> None:
+        for proc in self.procs:
+            kill(proc)
+        self.procs.clear()
+
+
+@pytest.fixture(scope="module")
+def ros(tmp_path_factory):
+    port = free_port()
+    uri = f"http://{HOST}:{port}"
+    home = tmp_path_factory.mktemp("ros_home")
+    env = dict(os.environ, ROS_MASTER_URI=uri, ROS_IP=HOST, ROS_HOME=str(home), ROS_LOG_DIR=str(home / "log"))
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p)
+    master = subprocess.Popen(
+        ["rosmaster", "--core", "-p", str(port)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=open(home / "rosmaster.log", "w"),
+        start_new_session=True,
+    )
+    saved = {k: os.environ.get(k) for k in ("ROS_IP", "ROS_HOME", "ROS_LOG_DIR")}
+    try:
+        wait_for_master(uri, 20.0)
+        os.environ.update(ROS_IP=HOST, ROS_HOME=env["ROS_HOME"], ROS_LOG_DIR=env["ROS_LOG_DIR"])
+        init_node("avsi_test_client", master_uri=uri, timeout_s=5.0)
+        yield Ros(uri, env)
+    finally:
+        kill(master)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+@pytest.fixture
+def procs(ros):
+    """``ros``, killing every process the test started when it ends."""
+    yield ros
+    ros.kill_all()
+
+
+def connect(ns: str, **topics) -> CrtkArm:
+    return CrtkArm.connect(ns.strip("/").lower(), CrtkTopics(namespace=ns, **topics), timeout_s=15.0)
+
+
+def wait_for(predicate, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.01)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def test_enable_home_handshake(procs):
+    ns = procs.namespace()
+    procs.fake_psm(ns, "--home-time", "0.3")
+    arm = connect(ns)
+    try:
+        s = arm.state()
+        assert (s.operating_state, s.enabled, s.homed) == ("DISABLED", False, False)
+        arm.enable(timeout_s=5.0)
+        assert arm.state().enabled and not arm.state().homed
+        start = time.monotonic()
+        arm.home(timeout_s=5.0)
+        assert time.monotonic() - start >= 0.25  # the fake's homing took its time
+        s = arm.state()
+        assert s.enabled and s.homed and not s.busy
+        assert s.T_base_tip.shape == (4, 4) and s.age() < 0.5
+    finally:
+        arm.close()
+
+
+def test_home_times_out_with_the_state_it_saw(procs):
+    ns = procs.namespace()
+    procs.fake_psm(ns, "--home-time", "30")
+    arm = connect(ns)
+    try:
+        with pytest.raises(ArmTimeout, match=r"did not home within 0.5 s .*state ENABLED, homed False, busy True"):
+            arm.home(timeout_s=0.5)
+    finally:
+        arm.close()
+
+
+def test_move_cp_converges_at_bounded_speed(procs):
+    ns = procs.namespace()
+    procs.fake_psm(ns, "--speed", "0.02", "--home-time", "0.05")
+    arm = connect(ns)
+    try:
+        arm.home(timeout_s=5.0)
+        start = arm.state().T_base_tip
+        goal = start.copy()
+        goal[:3, 3] += [0.01, -0.005, 0.004]
+        goal[:3, :3] = goal[:3, :3] @ rotation_exp([0.0, 0.0, 0.2])
+        t0 = time.monotonic()
+        arm.move_cp(goal)
+        wait_for(lambda: arm.state().busy, 5.0, "busy")
+        mid = arm.state()
+        assert np.linalg.norm(mid.position - start[:3, 3]) < np.linalg.norm(goal[:3, 3] - start[:3, 3])
+        wait_for(lambda: not arm.state().busy, 10.0, "the move to end")
+        elapsed = time.monotonic() - t0
+        end = arm.state().T_base_tip
+        np.testing.assert_allclose(end, goal, atol=1e-6)
+        assert elapsed >= np.linalg.norm(goal[:3, 3] - start[:3, 3]) / 0.02 * 0.9  # not faster than 20 mm/s
+        np.testing.assert_allclose(arm.state().T_base_setpoint, goal, atol=1e-6)
+    finally:
+        arm.close()
+
+
+def test_servo_cp_and_jaw(procs):
+    ns = procs.namespace()
+    procs.fake_psm(ns, "--home-time", "0.05", "--jaw-speed", "2.0")
+    arm = connect(ns)
+    try:
+        arm.home(timeout_s=5.0)
+        target = arm.state().T_base_tip.copy()
+        target[:3, 3] += [0.0005, 0.0, 0.0]
+        arm.servo_cp(target)
+        wait_for(lambda: np.allclose(arm.state().T_base_tip, target, atol=1e-9), 5.0, "servo_cp")
+        arm.move_jaw(1.0)
+        wait_for(lambda: 0.05 < arm.state().jaw < 0.95, 5.0, "the jaw on its way")
+        wait_for(lambda: abs(arm.state().jaw - 1.0) < 1e-9, 5.0, "the jaw open")
+        arm.servo_jaw(-0.3)
+        wait_for(lambda: abs(arm.state().jaw + 0.3) < 1e-9, 5.0, "the jaw closed at once")
+    finally:
+        arm.close()
+
+
+def test_motion_is_ignored_until_homed(procs):
+    ns = procs.namespace()
+    procs.fake_psm(ns)
+    arm = connect(ns)
+    try:
+        before = arm.state().T_base_tip
+        moved = before.copy()
+        moved[:3, 3] += 0.001
+        arm.servo_cp(moved)
+        time.sleep(0.2)
+        np.testing.assert_allclose(arm.state().T_base_tip, before)
+    finally:
+        arm.close()
+
+
+def _topic_types(ros) -> tuple[dict[str, str], dict[str, list[str]], dict[str, list[str]]]:
+    import rosgraph
+
+    master = rosgraph.Master("/avsi_test_probe", master_uri=ros.uri)
+    types = dict(master.getTopicTypes())
+    pubs, subs, _ = master.getSystemState()
+    return types, {t: n for t, n in pubs}, {t: n for t, n in subs}
+
+
+@pytest.mark.parametrize("cp_type", ["PoseStamped", "TransformStamped"])
+def test_exact_topic_names_and_types(procs, cp_type):
+    ns = procs.namespace()
+    procs.fake_psm(ns, "--cp-type", cp_type)
+    arm = connect(ns, cp_type=cp_type)
+    try:
+        types, pubs, subs = _topic_types(procs)
+        cp = f"geometry_msgs/{cp_type}"
+        robot_out = {"measured_cp": cp, "setpoint_cp": cp, "operating_state": "crtk_msgs/OperatingState", "jaw/measured_js": "sensor_msgs/JointState"}
+        robot_in = {
+            "state_command": "crtk_msgs/StringStamped",
+            "move_cp": cp,
+            "servo_cp": cp,
+            "jaw/move_jp": "sensor_msgs/JointState",
+            "jaw/servo_jp": "sensor_msgs/JointState",
+            "hold": "std_msgs/Empty",
+        }
+        for rel, ros_type in {**robot_out, **robot_in}.items():
+            topic = f"{ns}/{rel}"
+            assert types.get(topic) == ros_type, topic
+        client = [n for n in pubs[f"{ns}/move_cp"]]
+        assert any(n.startswith("/avsi_test_client") for n in client)
+        for rel in robot_out:
+            assert any(n.startswith("/avsi_test_client") for n in subs[f"{ns}/{rel}"]), rel
+            assert any(n.startswith("/fake_") for n in pubs[f"{ns}/{rel}"]), rel
+        for rel in robot_in:
+            assert any(n.startswith("/fake_") for n in subs[f"{ns}/{rel}"]), rel
+    finally:
+        arm.close()
+
+
+def test_state_goes_stale_when_the_node_dies(procs):
+    ns = procs.namespace()
+    node = procs.fake_psm(ns, "--home-time", "0.05")
+    arm = connect(ns)
+    try:
+        arm.home(timeout_s=5.0)
+        layer = SafetyLayer({"psm1": arm}, {"psm1": _LIMITS_AROUND(arm)}, stale_after_s=0.2)
+        safe = layer.arm("psm1")
+        safe.servo_cp(arm.state().T_base_tip)  # fresh: accepted
+        assert arm.state().age() < 0.2
+        kill(node)
+        time.sleep(0.4)
+        assert arm.state().age() > 0.35
+        with pytest.raises(SafetyViolation) as info:
+            safe.servo_cp(arm.state().T_base_tip)
+        assert info.value.rule == "fresh_state"
+    finally:
+        arm.close()
+
+
+def test_connect_names_a_missing_arm(procs):
+    with pytest.raises(ArmTimeout, match=r"nothing received yet on measured_cp, operating_state, jaw/measured_js under /nobody"):
+        CrtkArm.connect("psm1", CrtkTopics(namespace="/nobody"), timeout_s=0.5)
+
+
+def test_unreachable_master_is_a_clear_error_within_the_timeout(ros):
+    closed = f"http://{HOST}:{free_port()}"
+    t0 = time.monotonic()
+    with pytest.raises(MasterUnreachable, match=rf"no ROS master answers at {closed} within 0.5 s"):
+        wait_for_master(closed, 0.5)
+    assert time.monotonic() - t0 < 1.5
+    # a port that accepts but never answers (a hung master) times out too
+    with socket.socket() as silent:
+        silent.bind((HOST, 0))
+        silent.listen()
+        uri = f"http://{HOST}:{silent.getsockname()[1]}"
+        t0 = time.monotonic()
+        with pytest.raises(MasterUnreachable, match="TimeoutError|timed out"):
+            wait_for_master(uri, 0.5)
+        assert time.monotonic() - t0 < 2.0
+
+
+def test_unreachable_master_from_a_fresh_process(ros):
+    """The real entry point, in a process with no node yet: connect() fails fast, naming the master."""
+    closed = f"http://{HOST}:{free_port()}"
+    code = (
+        "import time; t = time.monotonic()\n"
+        "from avsi_gym.dvrk.crtk_ros1 import CrtkArm, CrtkTopics, MasterUnreachable\n"
+        "try:\n"
+        f"    CrtkArm.connect('psm1', CrtkTopics(), master_uri={closed!r}, timeout_s=1.0)\n"
+        "except MasterUnreachable as exc:\n"
+        "    print('ERR', exc); print('ELAPSED', time.monotonic() - t)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=ros.env, cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert f"ERR no ROS master answers at {closed} within 1.0 s" in out.stdout, out.stdout + out.stderr
+    elapsed = float(out.stdout.split("ELAPSED")[1])
+    assert elapsed < 3.0
+    node = subprocess.run(
+        [sys.executable, "-m", "avsi_gym.dvrk.fake_psm", "--master-timeout", "1"],
+        env=dict(ros.env, ROS_MASTER_URI=closed),
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert node.returncode == 1 and "no ROS master answers" in node.stderr
+
+
+# ---- the safety layer on the wire --------------------------------------------
+
+
+def _LIMITS_AROUND(arm: CrtkArm, half_box: float = 0.01) -> ArmLimits:
+    p = arm.state().position
+    return ArmLimits(
+        workspace_min=p - half_box,
+        workspace_max=p + half_box,
+        max_step_m=0.003,
+        max_step_rad=0.1,
+        max_speed_m_s=0.05,
+        max_angular_speed_rad_s=1.0,
+        jaw_min_rad=-0.35,
+        jaw_max_rad=1.05,
+    )
+
+
+class _Recorder:
+    """Every command message that crosses the wire on an arm's command topics."""
+
+    def __init__(self, topics: CrtkTopics) -> None:
+        import geometry_msgs.msg
+        import sensor_msgs.msg
+
+        self.lock = threading.Lock()
+        self.poses: list[np.ndarray] = []
+        self.jaws: list[float] = []
+        cp = getattr(geometry_msgs.msg, topics.cp_type)
+        self.subs = [
+            rospy.Subscriber(topics.topic(k), cp, self._pose, queue_size=1000) for k in ("move_cp", "servo_cp")
+        ] + [rospy.Subscriber(topics.topic(k), sensor_msgs.msg.JointState, self._jaw, queue_size=1000) for k in ("jaw_move_jp", "jaw_servo_jp")]
+
+    def _pose(self, msg) -> None:
+        with self.lock:
+            self.poses.append(msg_to_pose(msg))
+
+    def _jaw(self, msg) -> None:
+        with self.lock:
+            self.jaws.extend(msg.position)
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.unregister()
+
+
+_wire_command = st.one_of(
+    st.tuples(st.sampled_from(["move_cp", "servo_cp"]), st.lists(st.floats(-0.004, 0.004), min_size=3, max_size=3), st.floats(-0.15, 0.15)),
+    st.tuples(st.sampled_from(["move_cp", "servo_cp"]), st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=3, max_size=3), st.floats(allow_nan=True)),
+    st.tuples(st.sampled_from(["move_jaw", "servo_jaw"]), st.just([]), st.floats(allow_nan=True, allow_infinity=True) | st.floats(-0.5, 1.2)),
+)
+
+
+@pytest.fixture(scope="module")
+def wire(ros):
+    """One fake PSM, a client arm and a recorder shared by the examples of the property test."""
+    ns = ros.namespace()
+    proc = ros.fake_psm(ns, "--home-time", "0.05", "--speed", "0.05")
+    arm = connect(ns)
+    arm.home(timeout_s=5.0)
+    recorder = _Recorder(arm.topics)
+    wait_for(lambda: all(s.get_num_connections() > 0 for s in recorder.subs), 10.0, "the recorder's connections")
+    limits = _LIMITS_AROUND(arm)
+    yield arm, recorder, limits
+    recorder.close()
+    arm.close()
+    kill(proc)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(st.lists(_wire_command, min_size=1, max_size=6))
+def test_no_command_outside_the_limits_is_ever_published(wire, commands):
+    arm, recorder, limits = wire
+    with recorder.lock:
+        recorder.poses.clear()
+        recorder.jaws.clear()
+    layer = SafetyLayer({"psm1": arm}, {"psm1": limits}, stale_after_s=0.5)
+    safe = layer.arm("psm1")
+    for kind, dp, angle in commands:
+        try:
+            if kind.endswith("_cp"):
+                T = arm.state().T_base_tip.copy()
+                with np.errstate(all="ignore"):  # a policy's inf/NaN output, refused by the layer
+                    T[:3, 3] += dp
+                    T[:3, :3] = T[:3, :3] @ rotation_exp([0.0, 0.0, angle])
+                getattr(safe, kind)(T)
+            else:
+                getattr(safe, kind)(angle)
+        except SafetyViolation:
+            layer.reset()
+        time.sleep(0.02)
+    forwarded = layer.sent("psm1")
+    n_jaw = sum(1 for kind, _ in forwarded if kind.endswith("jaw"))
+    time.sleep(0.1)
+    with recorder.lock:
+        poses, jaws = list(recorder.poses), list(recorder.jaws)
+    for T in poses:  # forwarded commands and holds (which re-send the current setpoint)
+        assert np.isfinite(T).all()
+        assert (T[:3, 3] >= limits.workspace_min - 1e-9).all() and (T[:3, 3] <= limits.workspace_max + 1e-9).all()
+    for a in jaws:
+        assert np.isfinite(a) and limits.jaw_min_rad <= a <= limits.jaw_max_rad
+    # nothing but forwarded jaw commands went out (queue_size 1 may drop an
+    # intermediate one, never the last)
+    assert len(jaws) <= n_jaw
+    if n_jaw:
+        assert jaws and jaws[-1] == [v for kind, v in forwarded if kind.endswith("jaw")][-1]
