@@ -17,7 +17,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 VENV="${1:-.venv}"
-PACKAGES=(python3-rospy python3-rosmaster python3-genpy python3-geometry-msgs python3-sensor-msgs python3-std-msgs)
+# libusb: pyrealsense2's wheel links against it (the RealSense camera backend and its test).
+PACKAGES=(python3-rospy python3-rosmaster python3-genpy python3-geometry-msgs python3-sensor-msgs python3-std-msgs libusb-1.0-0)
 DIST=/usr/lib/python3/dist-packages
 PTH_NAME=avsi-ros1-debian.pth
 

@@ -27,6 +27,9 @@ def test_the_example_loads_in_si_units():
     assert config.fixed_points_cam.shape == (2, 3)
     assert config.control_period_s == pytest.approx(0.1)
     assert config.camera.backend == "ros" and config.master_uri is None
+    assert config.T_world_cam[2, 2] < 0 and config.shunt_od_m == 0.008 and config.time_limit_s == 30.0
+    np.testing.assert_allclose(config.T_world_base("psm1"), config.T_world_cam @ config.T_cam_arm["psm1"])
+    np.testing.assert_allclose(config.fixed_points_world[0], (config.T_world_cam @ [*config.fixed_points_cam[0], 1.0])[:3])
 
 
 def _set(doc: dict, path: str, value) -> dict:
@@ -71,6 +74,14 @@ _DELETE = object()
         ("fixed_points.positions_cam", [[0, 0, 0.5]], r"fixed_points\.positions_cam: must be a list of 2"),
         ("ros.master_uri", 11311, r"ros\.master_uri: must be a string"),
         ("arms", {}, r"arms: name at least one arm"),
+        ("calibration.T_world_cam", _DELETE, r"calibration\.T_world_cam: missing"),
+        # a camera looking up (world z not up from the table, or a wrong frame)
+        ("calibration.T_world_cam", [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.5], [0, 0, 0, 1]],
+         r"calibration\.T_world_cam: .*must look down at the table .*not its inverse"),  # fmt: skip
+        ("calibration.T_world_cam", [[1, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, -0.4], [0, 0, 0, 1]],
+         r"calibration\.T_world_cam: the camera is -0\.400 m above the world origin"),  # fmt: skip
+        ("task.shunt_od_m", 8, r"task\.shunt_od_m: 8 m is outside"),
+        ("task.speed", 1, r"task\.speed: unknown key"),
     ],
 )
 def test_a_bad_field_is_named(doc, path, value, message):

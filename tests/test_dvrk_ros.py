@@ -1,25 +1,22 @@
 """The CRTK client against real ROS 1: a real rosmaster, fake PSM nodes in their own processes.
 
-Each test module run starts ``rosmaster --core`` on 127.0.0.1 on a free port;
+The session's ``rosmaster --core`` on 127.0.0.1 on a free port (``tests/conftest.py``);
 fake PSMs are ``python -m avsi_gym.dvrk.fake_psm`` subprocesses, each under its
 own namespace so that one test's node never talks to another's client; every
 process is killed at teardown. This process's own ROS node (the client) can
 talk to one master only, for its whole life (rospy's rule), hence one master
-per module.
+per pytest process.
 
 Skipped only when rospy cannot be imported (``bash scripts/install_ros.sh``).
 """
 
 from __future__ import annotations
 
-import os
-import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -29,118 +26,17 @@ try:
 except ImportError as exc:
     pytest.skip(f"ROS 1 cannot be imported ({exc}); 'bash scripts/install_ros.sh' installs it", allow_module_level=True)
 
+from dvrk_harness import HOST, REPO, free_port, kill, wait_for
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from avsi_gym.dvrk.arm import ArmTimeout, rotation_exp
-from avsi_gym.dvrk.crtk_ros1 import CrtkArm, CrtkTopics, MasterUnreachable, init_node, msg_to_pose, wait_for_master
+from avsi_gym.dvrk.crtk_ros1 import CrtkArm, CrtkTopics, MasterUnreachable, msg_to_pose, wait_for_master
 from avsi_gym.dvrk.safety import ArmLimits, SafetyLayer, SafetyViolation
-
-REPO = Path(__file__).resolve().parents[1]
-HOST = "127.0.0.1"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind((HOST, 0))
-        return s.getsockname()[1]
-
-
-def kill(proc: subprocess.Popen) -> None:
-    """SIGKILL the process group (rosmaster forks nothing, but be sure) and reap it."""
-    if proc.poll() is None:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-    proc.wait(timeout=10)
-
-
-class Ros:
-    """The module's master, its environment, and the processes a test started."""
-
-    def __init__(self, uri: str, env: dict[str, str]) -> None:
-        self.uri, self.env = uri, env
-        self.procs: list[subprocess.Popen] = []
-        self._n = 0
-
-    def namespace(self, arm: str = "PSM1") -> str:
-        self._n += 1
-        return f"/t{self._n}/{arm}"
-
-    def fake_psm(self, namespace: str, *args: str) -> subprocess.Popen:
-        """Start a fake PSM and return once it serves its topics (its output goes to a log file)."""
-        log = Path(self.env["ROS_HOME"]) / f"fake{namespace.replace('/', '_')}.log"
-        with open(log, "w") as out:
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "avsi_gym.dvrk.fake_psm", "--ns", namespace, *args],
-                env=self.env,
-                cwd=REPO,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-                start_new_session=True,
-            )
-        self.procs.append(proc)
-        deadline = time.monotonic() + 60.0
-        while "serving" not in log.read_text():
-            assert proc.poll() is None and time.monotonic() < deadline, f"fake_psm did not start:\n{log.read_text()}"
-            time.sleep(0.05)
-        return proc
-
-    def kill_all(self) -> None:
-        for proc in self.procs:
-            kill(proc)
-        self.procs.clear()
-
-
-@pytest.fixture(scope="module")
-def ros(tmp_path_factory):
-    port = free_port()
-    uri = f"http://{HOST}:{port}"
-    home = tmp_path_factory.mktemp("ros_home")
-    env = dict(os.environ, ROS_MASTER_URI=uri, ROS_IP=HOST, ROS_HOME=str(home), ROS_LOG_DIR=str(home / "log"))
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p)
-    master = subprocess.Popen(
-        ["rosmaster", "--core", "-p", str(port)],
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=open(home / "rosmaster.log", "w"),
-        start_new_session=True,
-    )
-    saved = {k: os.environ.get(k) for k in ("ROS_IP", "ROS_HOME", "ROS_LOG_DIR")}
-    try:
-        wait_for_master(uri, 20.0)
-        os.environ.update(ROS_IP=HOST, ROS_HOME=env["ROS_HOME"], ROS_LOG_DIR=env["ROS_LOG_DIR"])
-        init_node("avsi_test_client", master_uri=uri, timeout_s=5.0)
-        yield Ros(uri, env)
-    finally:
-        kill(master)
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
-@pytest.fixture
-def procs(ros):
-    """``ros``, killing every process the test started when it ends."""
-    yield ros
-    ros.kill_all()
 
 
 def connect(ns: str, **topics) -> CrtkArm:
     return CrtkArm.connect(ns.strip("/").lower(), CrtkTopics(namespace=ns, **topics), timeout_s=15.0)
-
-
-def wait_for(predicate, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.01)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 def test_enable_home_handshake(procs):

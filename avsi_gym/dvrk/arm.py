@@ -187,9 +187,9 @@ def rotation_vector(R: np.ndarray) -> np.ndarray:
     """Axis * angle (rad) of a rotation matrix; robust near 0 and pi."""
     R = np.asarray(R, dtype=np.float64)
     angle = math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
-    if angle < 1e-12:
-        return np.zeros(3)
     axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if angle < 1e-6:  # the skew part is 2 sin(angle) * axis ~ 2 w (the trace rounds to 3, its norm may be 0)
+        return axis / 2.0
     if angle > math.pi - 1e-4:  # the skew part vanishes: the axis is the symmetric part's column
         S = (R + np.eye(3)) / 2.0
         axis = S[:, int(np.argmax(np.diag(S)))]

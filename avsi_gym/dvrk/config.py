@@ -40,6 +40,11 @@ CAMERA_BACKENDS: dict[str, tuple[str, ...]] = {
 MAX_TRANSLATION_M = 2.0
 """No dVRK workspace or camera sits further than this from an arm's base: a
 larger number is millimetres."""
+MIN_CAMERA_TILT = 0.1
+"""The camera must look down at the table: its optical axis' world z component
+below -0.1 (about 6 deg below the horizontal). A T_world_cam failing this is
+usually a world frame without z up, camera axes that are not OpenCV's, or (for
+some poses) the inverse."""
 _TOPIC_KEYS = tuple(n for n in CrtkTopics.field_names() if n not in ("namespace", "cp_type"))
 
 
@@ -73,6 +78,9 @@ class DvrkConfig:
     T_cam_arm: dict[str, np.ndarray]  # arm name -> T_cam_<arm> (4, 4)
     camera: CameraConfig
     fixed_points_cam: np.ndarray  # (2, 3) holders' grip points, camera frame, m
+    T_world_cam: np.ndarray  # (4, 4) the camera in the world frame (z up from the table, as the simulator's)
+    shunt_od_m: float  # outer diameter of the shunt in PSM2's jaw, m
+    time_limit_s: float  # the trial's time limit (the envs': 30 s)
 
     @property
     def control_period_s(self) -> float:
@@ -80,6 +88,15 @@ class DvrkConfig:
 
     def limits(self) -> dict[str, ArmLimits]:
         return {name: arm.limits for name, arm in self.arms.items()}
+
+    @property
+    def fixed_points_world(self) -> np.ndarray:
+        """(2, 3) the holders' grip points in the world frame, m."""
+        return self.fixed_points_cam @ self.T_world_cam[:3, :3].T + self.T_world_cam[:3, 3]
+
+    def T_world_base(self, arm: str) -> np.ndarray:
+        """Arm ``arm``'s base frame in the world: ``T_world_cam @ T_cam_<arm>``."""
+        return self.T_world_cam @ self.T_cam_arm[arm]
 
 
 def load_config(path: str | Path) -> DvrkConfig:
@@ -97,7 +114,7 @@ def load_config(path: str | Path) -> DvrkConfig:
 def parse_config(data: Any, source: str = "dvrk.yaml", path: Path | None = None) -> DvrkConfig:
     """Validate an already-parsed document (what :func:`load_config` reads)."""
     root = _Node(data, source, "")
-    root.keys(required=("arms", "calibration", "camera", "fixed_points"), optional=("ros", "control"))
+    root.keys(required=("arms", "calibration", "camera", "fixed_points"), optional=("ros", "control", "task"))
     ros = root.child("ros", {})
     ros.keys(optional=("master_uri", "connect_timeout_s"))
     control = root.child("control", {})
@@ -109,7 +126,9 @@ def parse_config(data: Any, source: str = "dvrk.yaml", path: Path | None = None)
         arms_node.fail(f"name at least one arm ({', '.join(ARM_NAMES)})")
     arms = {name: _arm(arms_node.child(name), name) for name in arms_node.value}
     calibration = root.child("calibration")
-    calibration.keys(required=tuple(f"T_cam_{name}" for name in arms))
+    calibration.keys(required=("T_world_cam", *(f"T_cam_{name}" for name in arms)))
+    task = root.child("task", {})
+    task.keys(optional=("shunt_od_m", "time_limit_s"))
     return DvrkConfig(
         path=path,
         master_uri=ros.string("master_uri", None),
@@ -120,7 +139,26 @@ def parse_config(data: Any, source: str = "dvrk.yaml", path: Path | None = None)
         T_cam_arm={name: calibration.transform(f"T_cam_{name}") for name in arms},
         camera=_camera(root.child("camera")),
         fixed_points_cam=_fixed_points(root.child("fixed_points")),
+        T_world_cam=_world_camera(calibration),
+        shunt_od_m=task.number("shunt_od_m", 0.014, low=0.002, high=0.03, unit="m"),
+        time_limit_s=task.number("time_limit_s", 30.0, low=0.1, high=600.0, unit="s"),
     )
+
+
+def _world_camera(calibration: _Node) -> np.ndarray:
+    """``T_world_cam``, checked to put the camera above the table looking down (world z up)."""
+    T = calibration.transform("T_world_cam")
+    down = float(T[2, 2])  # world z of the optical axis
+    if down > -MIN_CAMERA_TILT:
+        calibration.fail(
+            f"the camera's optical axis has world z component {down:+.2f}: it must look down at the table "
+            f"(below {-MIN_CAMERA_TILT:g}) in a world frame with z up; check it is T_world_cam, not its inverse, "
+            "with OpenCV camera axes (z forward)",
+            "T_world_cam",
+        )
+    if T[2, 3] <= 0:
+        calibration.fail(f"the camera is {T[2, 3]:.3f} m above the world origin: the world's z must point up from the table", "T_world_cam")
+    return T
 
 
 def _arm(node: _Node, name: str) -> ArmConfig:

@@ -42,7 +42,19 @@ arms:
     jaw_min_rad: -0.349
     jaw_max_rad: 1.047
 
+task:
+  shunt_od_m: 0.008           # outer diameter of the shunt held by PSM2 (the envs' shunt_od_mm / 1000)
+  time_limit_s: 30.0          # the trial ends (arms held) after this long, as the envs' time limit
+
 calibration:
+  # The camera in the world frame the policies were trained in: z up from the
+  # table (as the simulator's world), x/y on the table. p_world = T_world_cam @ p_cam.
+  # Checked on load: the camera must be above the origin, looking down.
+  T_world_cam:
+    - [1.0, 0.0, 0.0, 0.0]
+    - [0.0, -0.766044, 0.642788, -0.321394]
+    - [0.0, -0.642788, -0.766044, 0.443022]
+    - [0.0, 0.0, 0.0, 1.0]
   # Each arm's base frame in the camera frame (OpenCV axes: x right, y down,
   # z forward): p_cam = T_cam_psm1 @ p_psm1. From a hand-eye calibration.
   T_cam_psm1:

@@ -1,0 +1,136 @@
+"""``avsi-dvrk check``: connect to the arms and the camera of a dvrk.yaml and report; move nothing.
+
+It prints the calibration (where the camera and each arm's base are in the
+world frame, the holders' points), then each arm's state (operating state,
+homed, tip in its base frame and in the world, jaw, whether the tip is inside
+its safety workspace) and one camera frame's shape, depth and intrinsics. An
+unreachable master, a missing arm or a silent camera is one clear line each.
+Exit status 0 when everything answered, 1 otherwise, 2 for a bad config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from avsi_gym.dvrk.config import DvrkConfig
+
+
+def connect_arms(config: DvrkConfig) -> dict:
+    """A connected :class:`~avsi_gym.dvrk.crtk_ros1.CrtkArm` per arm of the config (``ArmError`` naming the first that fails)."""
+    from avsi_gym.dvrk.crtk_ros1 import CrtkArm, init_node
+
+    init_node(master_uri=config.master_uri, timeout_s=config.connect_timeout_s)
+    arms = {}
+    try:
+        for name, arm in config.arms.items():
+            arms[name] = CrtkArm.connect(name, arm.topics, config.master_uri, config.connect_timeout_s)
+    except BaseException:
+        for arm in arms.values():
+            arm.close()
+        raise
+    return arms
+
+
+def _mm(v: np.ndarray) -> str:
+    return "[" + ", ".join(f"{x * 1e3:7.1f}" for x in v) + "] mm"
+
+
+def report_calibration(config: DvrkConfig) -> list[str]:
+    T = config.T_world_cam
+    tilt = math.degrees(math.asin(-float(T[2, 2])))
+    lines = [f"camera: at {_mm(T[:3, 3])} in the world, looking {tilt:.0f} deg below the horizontal"]
+    for name in config.arms:
+        lines.append(f"{name} base: at {_mm(config.T_world_base(name)[:3, 3])} in the world")
+    fixed = config.fixed_points_world
+    lines.append(f"fixed points (world): {_mm(fixed[0])}, {_mm(fixed[1])} ({np.linalg.norm(fixed[0] - fixed[1]) * 1e3:.1f} mm apart)")
+    return lines
+
+
+def report_arm(config: DvrkConfig, name: str, arm) -> tuple[bool, list[str]]:
+    s = arm.state()
+    lim = config.arms[name].limits
+    p = s.position
+    inside = bool(((p >= lim.workspace_min) & (p <= lim.workspace_max)).all())
+    ready = s.enabled and s.homed
+    lines = [
+        f"{name}: {s.operating_state}, homed {s.homed}, busy {s.busy}, state {s.age() * 1e3:.0f} ms old"
+        + ("" if ready else "  (enable and home it before a run: dVRK console, or 'avsi-dvrk run --home')"),
+        f"  tip {_mm(p)} in its base frame, {_mm((config.T_world_base(name) @ s.T_base_tip)[:3, 3])} in the world; jaw {math.degrees(s.jaw):.1f} deg",
+        f"  tip {'inside' if inside else 'OUTSIDE'} its safety workspace {_mm(lim.workspace_min)} .. {_mm(lim.workspace_max)}",
+    ]
+    return inside and s.age() <= config.stale_after_s, lines
+
+
+def report_camera(config: DvrkConfig) -> list[str]:
+    from avsi_gym.dvrk.camera import open_camera
+
+    camera = open_camera(config.camera.backend, config.camera.options)
+    try:
+        frame = camera.capture()
+    finally:
+        camera.close()
+    rgbd = frame.to_rgbd(config.T_world_cam)  # validates the arrays
+    valid = rgbd.depth > 0
+    median = float(np.median(rgbd.depth[valid])) if valid.any() else float("nan")
+    return [
+        f"camera ({config.camera.backend}): {rgbd.shape[1]}x{rgbd.shape[0]}, depth valid on {valid.mean() * 100:.0f} % "
+        f"(median {median:.3f} m), fx {rgbd.K[0, 0]:.1f} px"
+    ]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="avsi-dvrk check", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", type=Path, required=True)
+    parser.add_argument("--no-camera", action="store_true", help="skip the camera")
+    args = parser.parse_args(argv)
+
+    from avsi_gym.dvrk.arm import ArmError
+    from avsi_gym.dvrk.camera import CameraError
+    from avsi_gym.dvrk.config import ConfigError, load_config
+    from avsi_gym.dvrk.crtk_ros1 import CrtkArm, init_node
+
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        print(f"avsi-dvrk check: {exc}", file=sys.stderr)
+        return 2
+    for line in report_calibration(config):
+        print(line)
+    try:
+        uri = init_node(master_uri=config.master_uri, timeout_s=config.connect_timeout_s)
+    except ArmError as exc:
+        print(f"FAIL ros: {exc}")
+        return 1
+    print(f"ros master: {uri}")
+    ok = True
+    for name, arm_config in config.arms.items():
+        try:
+            arm = CrtkArm.connect(name, arm_config.topics, config.master_uri, config.connect_timeout_s)
+        except ArmError as exc:
+            print(f"FAIL {name}: {exc}")
+            ok = False
+            continue
+        try:
+            good, lines = report_arm(config, name, arm)
+            ok &= good
+            print("\n".join(lines))
+        finally:
+            arm.close()
+    if not args.no_camera:
+        try:
+            print("\n".join(report_camera(config)))
+        except (CameraError, ValueError) as exc:
+            print(f"FAIL camera: {exc}")
+            ok = False
+    print("check: OK (nothing was moved)" if ok else "check: problems above (nothing was moved)")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,423 @@
+"""A simulator-backed dVRK: the CRTK topics of PSM1 and PSM2 and a camera, served from a MuJoCo env.
+
+    avsi-dvrk sim-server --shunt-od-mm 8 --vessel-angle-deg 0 --seed 1 --write-config sim.yaml
+    avsi-dvrk run --config sim.yaml --policy scripted --home
+
+So everything ``avsi-dvrk run`` does on a robot (topics, messages, the
+enable/home handshake, calibration, camera images, the safety layer, timing)
+is exercised end to end against a trial whose verdict is the simulator's own.
+
+Design: it wraps ``AVSI/ShuntInsertion-v0`` (oracle perception, for the env's
+own bookkeeping only: the runner perceives from the served images). Each arm's
+base frame is placed somewhere in the world (:func:`base_frames`, deliberately
+not the identity) and every pose on the wire is in it. Each control tick
+(``control_dt`` of wall time) the latest commanded pose (``servo_cp`` or
+``move_cp``, base frame) is turned into the env action that moves the arm's
+setpoint toward it at most at the env's speed (clipped to [-1, 1]), the latest
+jaw goal into the jaw action, and the env steps: its physics, stage logic,
+termination and success verdict decide. When the env ends, the verdict is
+published latched as JSON on ``<prefix>/avsi_sim/verdict`` (``std_msgs/String``)
+and printed; later motion commands are ignored.
+
+The env's clock starts with the first motion command (a phantom on a bench
+waits for the robot), so a slow start of the client does not eat its time
+limit. Arms start DISABLED and unhomed (:class:`~avsi_gym.dvrk.fake_psm.PsmModel`'s
+state machine); motion is ignored until enabled and homed, as the dVRK does.
+Measured poses are the env's *measured* tips (``sim.tip_pose``: the arm's
+hand-eye calibration error included), published at ``publish_hz`` by their own
+thread, so a long env step (the env's retract-and-settle) does not starve them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from avsi_gym.dvrk.arm import DISABLED, pose, rotation_exp, rotation_vector
+from avsi_gym.dvrk.fake_psm import PsmModel
+from avsi_gym.motion import ARM_ACTION_DIM, jaw_to_action
+
+ARMS = ("psm1", "psm2")
+WORKSPACE_MARGIN_M = 0.01
+"""The safety workspace written to the config is the env's box (mapped to each base
+frame) plus this much: the env clips first, the safety layer is the second line."""
+
+
+def base_frames(T_world_start: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``T_world_<arm>``: each base frame 12 cm above its arm's start, z pointing down-ish, turned about z.
+
+    Deliberately neither the identity nor axis-aligned, so that a frame mix-up in
+    the client shows as a wrong motion, not as a coincidence.
+    """
+    out = {}
+    for k, name in enumerate(ARMS):
+        p = T_world_start[name][:3, 3] + np.array([0.0, 0.0, 0.12])
+        R = rotation_exp([0.0, 0.0, (0.7 if k == 0 else -0.9)]) @ rotation_exp([math.pi - 0.3, 0.0, 0.0])
+        out[name] = pose(R, p)
+    return out
+
+
+@dataclass
+class _ArmServer:
+    model: PsmModel  # the CRTK state machine (its own kinematics unused)
+    T_world_base: np.ndarray
+    T_base_world: np.ndarray
+    goal_world: np.ndarray | None = None
+    jaw_goal: float | None = None
+
+
+class SimDvrk:
+    """The env, its arms' CRTK state and the topics; :meth:`serve` runs until ROS shuts down."""
+
+    def __init__(
+        self,
+        shunt_od_mm: float,
+        vessel_angle_deg: float,
+        seed: int,
+        prefix: str = "",
+        publish_hz: float = 50.0,
+        camera_period_s: float = 1.0,
+        home_time_s: float = 0.3,
+        time_limit_s: float | None = None,
+    ) -> None:
+        import gymnasium as gym
+
+        import avsi_gym  # noqa: F401  (registers the envs)
+
+        self.env = gym.make("AVSI/ShuntInsertion-v0", shunt_od_mm=shunt_od_mm, vessel_angle_deg=vessel_angle_deg, perception="oracle", time_limit_s=time_limit_s)
+        self.base = self.env.unwrapped
+        self.env.reset(seed=seed)
+        self.seed, self.prefix = seed, prefix.rstrip("/")
+        self.publish_hz, self.camera_period_s = publish_hz, camera_period_s
+        self.camera_rng = np.random.default_rng([seed, 1])  # not the env's: rendering must not change its draws
+        sim = self.base.sim
+        frames = base_frames({n: sim.tip_pose(n) for n in ARMS})
+        self.arms = {
+            n: _ArmServer(PsmModel(home_time_s=home_time_s, state=DISABLED), frames[n], np.linalg.inv(frames[n]), jaw_goal=sim.arms[n].jaw_set)
+            for n in ARMS
+        }
+        self.T_world_cam = self.base.perception_frame(self.camera_rng).T_world_cam
+        self.lock = threading.Lock()
+        self.started = False
+        self.steps, self.wall_started = 0, None
+        self.verdict: dict[str, Any] | None = None
+        self._snapshot = self._read_state()
+
+    # ---- geometry and the config it implies -----------------------------------
+
+    def namespace(self, arm: str) -> str:
+        return f"{self.prefix}/{arm.upper()}"
+
+    def topic(self, name: str) -> str:
+        return f"{self.prefix}/avsi_sim/{name}"
+
+    def config(self, master_uri: str | None) -> dict[str, Any]:
+        """A dvrk.yaml consistent with this server: transforms, topics, limits."""
+        base, sim = self.base, self.base.sim
+        centre = np.asarray(base.scene.vessel.rim_centre)
+        T_cam_world = np.linalg.inv(self.T_world_cam)
+        arms = {}
+        for n in ARMS:
+            spec = sim.arms[n].spec
+            half = np.asarray(spec.workspace_half_extent)
+            corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half + centre
+            T = self.arms[n].T_base_world
+            in_base = corners @ T[:3, :3].T + T[:3, 3]
+            arms[n] = {
+                "namespace": self.namespace(n),
+                "cp_type": "PoseStamped",
+                "workspace": {"min": _round(in_base.min(axis=0) - WORKSPACE_MARGIN_M), "max": _round(in_base.max(axis=0) + WORKSPACE_MARGIN_M)},
+                "max_step_m": 0.008,
+                "max_step_rad": 0.2,
+                "max_speed_m_s": 2.0 * spec.max_speed,
+                "max_angular_speed_rad_s": 2.0 * spec.max_angular_speed,
+                "jaw_min_rad": round(spec.jaw_closed - 0.01, 6),
+                "jaw_max_rad": round(spec.jaw_open + 0.01, 6),
+            }
+        fixed_cam = sim.holder_points() @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+        return {
+            "ros": {"master_uri": master_uri, "connect_timeout_s": 10.0},
+            "control": {"rate_hz": round(1.0 / base.control_dt, 6), "stale_after_s": 0.25},
+            "arms": arms,
+            "task": {"shunt_od_m": float(base.scene.shunt.outer_diameter), "time_limit_s": float(base.time_limit_s)},
+            "calibration": {
+                "T_world_cam": _round(self.T_world_cam),
+                **{f"T_cam_{n}": _round(T_cam_world @ self.arms[n].T_world_base) for n in ARMS},
+            },
+            "camera": {
+                "backend": "ros",
+                "rgb_topic": self.topic("camera/rgb"),
+                "depth_topic": self.topic("camera/depth"),
+                "camera_info_topic": self.topic("camera/camera_info"),
+                "depth_scale_m": 0.001,
+                "timeout_s": 3.0 * self.camera_period_s + 2.0,
+            },
+            "fixed_points": {"mode": "fixed", "positions_cam": _round(fixed_cam)},
+        }
+
+    # ---- the control tick -----------------------------------------------------
+
+    def action(self) -> np.ndarray:
+        """The env action moving each setpoint toward its arm's latest goal (caller holds the lock)."""
+        sim, dt = self.base.sim, self.base.control_dt
+        out = np.zeros(ARM_ACTION_DIM * len(ARMS))
+        for i, n in enumerate(ARMS):
+            arm, server = sim.arms[n], self.arms[n]
+            a = out[i * ARM_ACTION_DIM : (i + 1) * ARM_ACTION_DIM]
+            if server.goal_world is not None:
+                a[0:3] = _unit_clip((server.goal_world[:3, 3] - arm.p_set) / (arm.spec.max_speed * dt))
+                a[3:6] = _unit_clip(rotation_vector(server.goal_world[:3, :3] @ arm.R_set.T) / (arm.spec.max_angular_speed * dt))
+            a[6] = jaw_to_action(server.jaw_goal, arm.spec)
+        return out
+
+    def tick(self, dt: float) -> None:
+        with self.lock:
+            for server in self.arms.values():
+                server.model.step(dt)
+            if not self.started or self.verdict is not None:
+                return
+            action = self.action()
+        if self.wall_started is None:
+            self.wall_started = time.monotonic()
+        self.steps += 1
+        _, _, terminated, truncated, info = self.env.step(action)
+        snapshot = self._read_state()
+        with self.lock:
+            self._snapshot = snapshot
+            if terminated or truncated:
+                self.verdict = {
+                    "is_success": bool(info["is_success"]),
+                    "failure_mode": info["failure_mode"],
+                    "outcome": info["outcome"],
+                    "trial_time_s": float(info["trial_time_s"]),
+                    "terminated": bool(terminated),
+                    "env_steps": self.steps,
+                    "real_time_factor": self.steps * self.base.control_dt / max(time.monotonic() - self.wall_started, 1e-9),
+                    "seed": self.seed,
+                    "shunt_od_mm": float(self.base.scene.shunt.outer_diameter * 1000.0),
+                    "vessel_angle_deg": float(math.degrees(self.base.scene.vessel_angle)),
+                }
+
+    def _read_state(self) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
+        """Per arm: measured tip, setpoint (both base frame) and jaw angle, now."""
+        sim = self.base.sim
+        out = {}
+        for n in ARMS:
+            T = self.arms[n].T_base_world
+            out[n] = (T @ sim.tip_pose(n), T @ pose(sim.arms[n].R_set, sim.arms[n].p_set), sim.jaw_angle(n))
+        return out
+
+    # ---- commands (rospy threads) ---------------------------------------------
+
+    def on_pose(self, arm: str, T_base_tip: np.ndarray) -> None:
+        with self.lock:
+            server = self.arms[arm]
+            if not server.model.can_move or self.verdict is not None or not np.isfinite(T_base_tip).all():
+                return
+            server.goal_world = server.T_world_base @ T_base_tip
+            self.started = True
+
+    def on_jaw(self, arm: str, angle: float) -> None:
+        with self.lock:
+            server = self.arms[arm]
+            if not server.model.can_move or self.verdict is not None or not math.isfinite(angle):
+                return
+            server.jaw_goal = float(angle)
+            self.started = True
+
+    def on_hold(self, arm: str) -> None:
+        with self.lock:
+            server, sim = self.arms[arm], self.base.sim
+            server.goal_world = pose(sim.arms[arm].R_set, sim.arms[arm].p_set)
+
+    # ---- ROS ------------------------------------------------------------------
+
+    def serve(self, on_verdict=None) -> None:
+        """Subscribe, publish, and run the control loop until ROS shuts down (or it fails)."""
+        from avsi_gym.dvrk.crtk_ros1 import import_rospy
+
+        rospy = import_rospy()
+        import std_msgs.msg
+
+        handles = {n: self._arm_topics(n) for n in ARMS}
+        camera_pubs = {k: rospy.Publisher(self.topic(f"camera/{k}"), cls, queue_size=1, latch=True) for k, cls in (
+            ("rgb", _msg("sensor_msgs", "Image")), ("depth", _msg("sensor_msgs", "Image")), ("camera_info", _msg("sensor_msgs", "CameraInfo")))}  # fmt: skip
+        verdict_pub = rospy.Publisher(self.topic("verdict"), std_msgs.msg.String, queue_size=1, latch=True)
+        self._stop = threading.Event()
+        publisher = threading.Thread(target=self._publish_loop, args=(handles,), daemon=True)
+        publisher.start()
+        try:
+            self._control_loop(camera_pubs, verdict_pub, on_verdict)
+        finally:
+            self._stop.set()  # a dead simulation must not keep publishing its last state as fresh
+            publisher.join(timeout=1.0)
+
+    def _control_loop(self, camera_pubs, verdict_pub, on_verdict) -> None:
+        from avsi_gym.dvrk.camera import encode_camera_info, encode_image
+        from avsi_gym.dvrk.crtk_ros1 import import_rospy
+
+        rospy = import_rospy()
+        import std_msgs.msg
+
+        dt = self.base.control_dt
+        next_tick = last_frame = time.monotonic()
+        last_frame -= self.camera_period_s
+        verdict_sent = False
+        while not rospy.is_shutdown():
+            now = time.monotonic()
+            if now - last_frame >= self.camera_period_s:
+                frame = self.base.perception_frame(self.camera_rng)
+                stamp = rospy.Time.now()
+                h, w = frame.depth.shape
+                camera_pubs["rgb"].publish(encode_image(frame.rgb, "rgb8", stamp))
+                camera_pubs["depth"].publish(encode_image(frame.depth.astype(np.float32), "32FC1", stamp))
+                camera_pubs["camera_info"].publish(encode_camera_info(frame.K, w, h, stamp))
+                last_frame = now
+            self.tick(dt)
+            if self.verdict is not None and not verdict_sent:
+                verdict_pub.publish(std_msgs.msg.String(data=json.dumps(self.verdict)))
+                verdict_sent = True
+                if on_verdict is not None:
+                    on_verdict(self.verdict)
+            next_tick += dt
+            if time.monotonic() - next_tick > dt:
+                next_tick = time.monotonic()
+            time.sleep(max(next_tick - time.monotonic(), 0.0))
+
+    def _arm_topics(self, n: str) -> dict[str, Any]:
+        from avsi_gym.dvrk.crtk_ros1 import (
+            CrtkTopics,
+            cp_message_class,
+            import_rospy,
+            msg_to_pose,
+            operating_state_class,
+            string_stamped_class,
+        )
+
+        rospy = import_rospy()
+        t = CrtkTopics(namespace=self.namespace(n))
+        cp, JointState, Empty = cp_message_class("PoseStamped"), _msg("sensor_msgs", "JointState"), _msg("std_msgs", "Empty")
+        model = self.arms[n].model
+
+        def state_command(m) -> None:
+            with self.lock:
+                model.command_state(m.string)
+
+        def first(m) -> float:
+            return float(m.position[0]) if len(m.position) else float("nan")
+
+        subs = [
+            rospy.Subscriber(t.topic("state_command"), string_stamped_class(), state_command),
+            rospy.Subscriber(t.topic("move_cp"), cp, lambda m: self.on_pose(n, msg_to_pose(m))),
+            rospy.Subscriber(t.topic("servo_cp"), cp, lambda m: self.on_pose(n, msg_to_pose(m))),
+            rospy.Subscriber(t.topic("jaw_move_jp"), JointState, lambda m: self.on_jaw(n, first(m))),
+            rospy.Subscriber(t.topic("jaw_servo_jp"), JointState, lambda m: self.on_jaw(n, first(m))),
+            rospy.Subscriber(t.topic("hold"), Empty, lambda m: self.on_hold(n)),
+        ]
+        pubs = {
+            "measured_cp": rospy.Publisher(t.topic("measured_cp"), cp, queue_size=1),
+            "setpoint_cp": rospy.Publisher(t.topic("setpoint_cp"), cp, queue_size=1),
+            "operating_state": rospy.Publisher(t.topic("operating_state"), operating_state_class(), queue_size=1, latch=True),
+            "jaw_measured_js": rospy.Publisher(t.topic("jaw_measured_js"), JointState, queue_size=1),
+        }
+        return {"subs": subs, "pubs": pubs}
+
+    def _publish_loop(self, handles: dict[str, dict[str, Any]]) -> None:
+        from avsi_gym.dvrk.crtk_ros1 import cp_message_class, import_rospy, operating_state_class, pose_to_msg
+
+        rospy = import_rospy()
+        cp, OperatingState, JointState = cp_message_class("PoseStamped"), operating_state_class(), _msg("sensor_msgs", "JointState")
+        period = 1.0 / self.publish_hz
+        while not rospy.is_shutdown() and not self._stop.is_set():
+            with self.lock:
+                snapshot = dict(self._snapshot)
+                ops = {n: (s.model.state, s.model.homed, s.model.busy) for n, s in self.arms.items()}
+            stamp = rospy.Time.now()
+            for n in ARMS:
+                T_meas, T_set, jaw = snapshot[n]
+                pubs = handles[n]["pubs"]
+                pubs["measured_cp"].publish(pose_to_msg(T_meas, cp, stamp))
+                pubs["setpoint_cp"].publish(pose_to_msg(T_set, cp, stamp))
+                state, homed, busy = ops[n]
+                op = OperatingState(state=state, is_homed=homed, is_busy=busy)
+                op.header.stamp = stamp
+                pubs["operating_state"].publish(op)
+                js = JointState(position=[jaw])
+                js.header.stamp = stamp
+                pubs["jaw_measured_js"].publish(js)
+            time.sleep(period)
+
+
+def _msg(package: str, name: str):
+    module = __import__(f"{package}.msg", fromlist=[name])
+    return getattr(module, name)
+
+
+def _unit_clip(a: np.ndarray) -> np.ndarray:
+    """Scale ``a`` so that no entry exceeds 1 in magnitude (keeps the direction, unlike np.clip)."""
+    peak = float(np.abs(a).max())
+    return a / peak if peak > 1.0 else a
+
+
+def _round(a: np.ndarray) -> list:
+    return np.round(np.asarray(a, dtype=float), 9).tolist()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from avsi_gym.cli import non_negative_int, positive_float
+
+    parser = argparse.ArgumentParser(prog="avsi-dvrk sim-server", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--shunt-od-mm", type=positive_float, default=8.0)
+    parser.add_argument("--vessel-angle-deg", type=float, default=0.0)
+    parser.add_argument("--seed", type=non_negative_int, default=0)
+    parser.add_argument("--write-config", type=Path, default=None, metavar="PATH", help="write the matching dvrk.yaml here (else print it)")
+    parser.add_argument("--prefix", default="", help="namespace prefix of every topic, e.g. /sim (default: /PSM1, /PSM2, /avsi_sim)")
+    parser.add_argument("--time-limit-s", type=positive_float, default=None, help="the env's time limit (default: its own, 30 s)")
+    parser.add_argument("--camera-period", type=positive_float, default=1.0, help="seconds between rendered camera frames")
+    parser.add_argument("--master-timeout", type=positive_float, default=5.0)
+    args = parser.parse_args(argv)
+    if args.prefix and not args.prefix.startswith("/"):
+        parser.error(f"--prefix must start with '/', got {args.prefix!r}")
+
+    from avsi_gym.dvrk.crtk_ros1 import ArmError, init_node
+
+    try:
+        master = init_node("avsi_sim_dvrk", timeout_s=args.master_timeout)
+    except ArmError as exc:
+        print(f"sim-server: {exc}", file=sys.stderr)
+        return 1
+    server = SimDvrk(args.shunt_od_mm, args.vessel_angle_deg, args.seed, prefix=args.prefix, camera_period_s=args.camera_period, time_limit_s=args.time_limit_s)
+    text = yaml.safe_dump(server.config(master), sort_keys=False)
+    if args.write_config:
+        args.write_config.write_text(f"# written by avsi-dvrk sim-server (seed {args.seed}); see avsi_gym/dvrk/dvrk.example.yaml\n{text}")
+        print(f"sim-server: wrote {args.write_config}", flush=True)
+    else:
+        print(text, flush=True)
+    names = ", ".join(server.namespace(n) for n in ARMS)
+    print(f"sim-server: serving {names} and {server.topic('camera')} on {master}", flush=True)
+
+    def report(verdict: dict) -> None:
+        print(f"sim-server: verdict {json.dumps(verdict)}", flush=True)
+
+    try:
+        server.serve(on_verdict=report)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.env.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,147 @@
+"""``avsi-dvrk run``: one trial on the arms and camera of a dvrk.yaml, with a policy.
+
+    avsi-dvrk run --config dvrk.yaml --policy scripted --dry-run
+    avsi-dvrk run --config dvrk.yaml --policy scripted --confirm-each --speed-scale 0.25
+    avsi-dvrk run --config dvrk.yaml --policy residual        # or a model .zip
+
+Exit status: 0 when the trial completed (a dry run: when it ran to its end
+without a refusal or error), 1 otherwise, 2 for a bad config or policy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from avsi_gym.cli import non_negative_int
+
+EXPERIMENTS = {"dilation_screw": (True, True), "dilation_only": (True, False), "no_dilation": (False, True)}
+"""Table I's ablations of the scripted controller: (dilate, screw)."""
+ENV_CONTROL_DT = 0.04
+"""The envs' control period: a learned model was trained on steps this long."""
+
+
+def speed_scale(text: str) -> float:
+    value = float(text)
+    if not 0.0 < value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {value}")
+    return value
+
+
+def terminal_confirm(text: str) -> bool:
+    """Ask on the terminal before a motion; anything but 'y' declines (and ends the run)."""
+    try:
+        answer = input(f"{text}\n  move? [y/N] ")
+    except EOFError:
+        return False
+    return answer.strip().lower() in ("y", "yes")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="avsi-dvrk run", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", type=Path, required=True, help="dvrk.yaml (see avsi_gym/dvrk/dvrk.example.yaml)")
+    parser.add_argument("--policy", default="scripted", help="scripted, residual (the shipped model) or a model .zip")
+    parser.add_argument("--experiment", choices=EXPERIMENTS, default="dilation_screw", help="the scripted controller's ablation (Table I)")
+    parser.add_argument("--dry-run", action="store_true", help="compute and log everything, send nothing")
+    parser.add_argument("--confirm-each", action="store_true", help="ask on the terminal before every motion")
+    parser.add_argument("--speed-scale", type=speed_scale, default=1.0, help="play the trial this much slower than the envs (0, 1]")
+    parser.add_argument("--home", action="store_true", help="enable and home the arms first (homing moves the joints)")
+    parser.add_argument("--run-dir", type=Path, default=None, help="default: runs/dvrk-<UTC timestamp>")
+    parser.add_argument("--perception", choices=("unet", "unet-gray"), default="unet", help="segmentation weights (default: the envs')")
+    parser.add_argument("--rim-thickness-mm", type=float, default=None, help="rim bead thickness (default: the simulator's painted rim)")
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="seed of the RANSAC circle fit")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+
+    from avsi_gym.dvrk.config import ConfigError, load_config
+
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        print(f"avsi-dvrk run: {exc}", file=sys.stderr)
+        return 2
+    control_dt = args.speed_scale / config.rate_hz
+    from avsi_gym.dvrk.runner import PolicyContext
+
+    context = PolicyContext.for_trial(config.shunt_od_m, control_dt)
+    policy = _load_policy(args, context)
+    if policy is None:
+        return 2
+    if args.policy != "scripted" and abs(control_dt - ENV_CONTROL_DT) > 1e-9:
+        print(f"avsi-dvrk run: warning: the model was trained on {ENV_CONTROL_DT} s steps, this run ticks {control_dt:.4g} s "
+              f"(rate_hz {config.rate_hz:g}, speed scale {args.speed_scale:g}): its residual is applied per tick", file=sys.stderr)  # fmt: skip
+    return _run(args, config, context, policy)
+
+
+def _load_policy(args, context):
+    from policies.loading import PolicyLoadError, load_policy
+    from policies.scripted import ScriptedConfig
+
+    dilate, screw = EXPERIMENTS[args.experiment]
+    try:
+        return load_policy(args.policy, context, ScriptedConfig(dilate=dilate, screw=screw))
+    except (FileNotFoundError, PolicyLoadError) as exc:
+        print(f"avsi-dvrk run: {exc}", file=sys.stderr)
+        return None
+
+
+def _run(args, config, context, policy) -> int:
+    from avsi_gym.dvrk.arm import ArmError
+    from avsi_gym.dvrk.camera import CameraError, open_camera
+    from avsi_gym.dvrk.check import connect_arms
+    from avsi_gym.dvrk.runner import RunLog, Runner
+
+    try:
+        arms = connect_arms(config)
+    except ArmError as exc:
+        print(f"avsi-dvrk run: {exc}", file=sys.stderr)
+        return 1
+    camera = None
+    try:
+        camera = open_camera(config.camera.backend, config.camera.options)
+        log = RunLog(args.run_dir or RunLog.new_dir(), config.path)
+        runner = Runner(
+            config,
+            arms,
+            camera,
+            _perception(args),
+            policy,
+            context,
+            log,
+            dry_run=args.dry_run,
+            confirm=terminal_confirm if args.confirm_each else None,
+            home=args.home,
+            seed=args.seed,
+        )
+        print(f"avsi-dvrk run: {'DRY RUN, nothing is sent; ' if args.dry_run else ''}logging to {log.dir}", flush=True)
+        summary = runner.run()
+    except CameraError as exc:
+        print(f"avsi-dvrk run: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        if camera is not None:
+            camera.close()
+        for arm in arms.values():
+            arm.close()
+    print(f"avsi-dvrk run: {summary['status']}: {summary['detail']} ({summary['ticks']} ticks, {summary['wall_time_s']:.1f} s); {log.dir}", flush=True)
+    for r in summary["refusals"]:
+        print(f"  refused: {r['arm']} {r['command']} by {r['rule']}: {r['detail']}")
+    ok = summary["status"] == "completed" or (args.dry_run and summary["status"] == "time_limit")
+    return 0 if ok else 1
+
+
+def _perception(args):
+    """The envs' pipeline (``AVSIEnv._rim_pipeline``): the shipped U-Net and the painted rim's thickness."""
+    from avsi_gym.perception.pipeline import RimPerception
+    from avsi_gym.perception.render import PAINTED_RIM_THICKNESS
+    from avsi_gym.perception.segmenter import load_segmenter
+
+    thickness = PAINTED_RIM_THICKNESS if args.rim_thickness_mm is None else args.rim_thickness_mm * 1e-3
+    return RimPerception(load_segmenter(args.perception), rim_thickness=thickness)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

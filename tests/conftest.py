@@ -1,0 +1,55 @@
+"""Fixtures of the dVRK tests: one real rosmaster per pytest process (see ``dvrk_harness``)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+
+import pytest
+from dvrk_harness import HOST, Ros, free_port, kill, ros_env
+
+
+@pytest.fixture(scope="session")
+def ros(tmp_path_factory):
+    """``rosmaster --core`` on 127.0.0.1 on a free port, and this process's node on it.
+
+    Skips when rospy cannot be imported ('bash scripts/install_ros.sh' installs it)."""
+    try:
+        import rospy  # noqa: F401
+    except ImportError as exc:
+        pytest.skip(f"ROS 1 cannot be imported ({exc}); 'bash scripts/install_ros.sh' installs it")
+    from avsi_gym.dvrk.crtk_ros1 import init_node, wait_for_master
+
+    port = free_port()
+    uri = f"http://{HOST}:{port}"
+    home = tmp_path_factory.mktemp("ros_home")
+    env = ros_env(uri, home)
+    master = subprocess.Popen(
+        ["rosmaster", "--core", "-p", str(port)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=open(home / "rosmaster.log", "w"),
+        start_new_session=True,
+    )
+    saved = {k: os.environ.get(k) for k in ("ROS_IP", "ROS_HOME", "ROS_LOG_DIR")}
+    try:
+        wait_for_master(uri, 20.0)
+        os.environ.update(ROS_IP=HOST, ROS_HOME=env["ROS_HOME"], ROS_LOG_DIR=env["ROS_LOG_DIR"])
+        init_node("avsi_test_client", master_uri=uri, timeout_s=5.0)
+        ros = Ros(uri, env)
+        yield ros
+        ros.kill_all()
+    finally:
+        kill(master)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+@pytest.fixture
+def procs(ros):
+    """``ros``, killing every process the test started when it ends."""
+    yield ros
+    ros.kill_all()

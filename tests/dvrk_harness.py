@@ -1,0 +1,99 @@
+"""What the dVRK tests share: a real rosmaster on 127.0.0.1 and the processes a test starts.
+
+A process's rospy node can talk to one master for its whole life, so pytest's
+process has one master for the session (``tests/conftest.py``'s ``ros``
+fixture) and every other node (fake PSMs, the simulator-backed dVRK, image
+publishers, ``avsi-dvrk run``) is a subprocess, killed at teardown.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+HOST = "127.0.0.1"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind((HOST, 0))
+        return s.getsockname()[1]
+
+
+def kill(proc: subprocess.Popen, sig: int = signal.SIGKILL, timeout_s: float = 10.0) -> None:
+    """Signal the process group (a node may fork) and reap it."""
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            pass
+    proc.wait(timeout=timeout_s)
+
+
+def wait_for(predicate, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.01)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+class Ros:
+    """The session's master, its environment, and the processes a test started."""
+
+    def __init__(self, uri: str, env: dict[str, str]) -> None:
+        self.uri, self.env = uri, env
+        self.procs: list[subprocess.Popen] = []
+        self._n = 0
+
+    @property
+    def home(self) -> Path:
+        return Path(self.env["ROS_HOME"])
+
+    def namespace(self, arm: str = "PSM1") -> str:
+        self._n += 1
+        return f"/t{self._n}/{arm}"
+
+    def start(self, name: str, argv: Sequence[str], ready: str, timeout_s: float = 60.0, env: dict | None = None) -> subprocess.Popen:
+        """Start ``argv`` (output to ``<ROS_HOME>/<name>.log``); return once the log shows ``ready``."""
+        log = self.home / f"{name}.log"
+        with open(log, "w") as out:
+            proc = subprocess.Popen(list(argv), env=env or self.env, cwd=REPO, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+        self.procs.append(proc)
+        deadline = time.monotonic() + timeout_s
+        while ready not in log.read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, f"{name} did not start:\n{log.read_text()}"
+            time.sleep(0.05)
+        return proc
+
+    def log(self, name: str) -> str:
+        return (self.home / f"{name}.log").read_text()
+
+    def fake_psm(self, namespace: str, *args: str) -> subprocess.Popen:
+        """Start a fake PSM and return once it serves its topics."""
+        argv = [sys.executable, "-m", "avsi_gym.dvrk.fake_psm", "--ns", namespace, *args]
+        return self.start(f"fake{namespace.replace('/', '_')}", argv, "serving")
+
+    def kill_all(self) -> None:
+        for proc in self.procs:
+            kill(proc)
+        self.procs.clear()
+
+
+def ros_env(uri: str, home: Path) -> dict[str, str]:
+    env = dict(os.environ, ROS_MASTER_URI=uri, ROS_IP=HOST, ROS_HOME=str(home), ROS_LOG_DIR=str(home / "log"))
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p)
+    return env
+
+
+def python(*args: str) -> list[str]:
+    return [sys.executable, *args]

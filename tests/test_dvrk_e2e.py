@@ -1,0 +1,160 @@
+"""End to end: ``avsi-dvrk run --policy scripted`` against ``avsi-dvrk sim-server``, both as
+subprocesses on a real rosmaster, the runner perceiving with the U-Net from the served
+camera images; the simulator's own verdict says whether the 8 mm trial succeeded.
+
+Also through the same server: ``check`` reports without moving anything and names an
+unreachable master or a missing arm; a dry run publishes nothing on any command topic;
+``replay`` draws the run. One server for the module (its env ends with its verdict).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+
+import pytest
+import yaml
+from dvrk_harness import REPO, free_port, wait_for
+
+SEED = 1  # the scripted controller succeeds on this 8 mm / 0 deg scene in the env (test_dvrk_observation)
+SPEED_SCALE = "0.5"
+"""The trial is played at half the envs' speed: on 2 shared cores the server steps
+the env at 0.7-0.9 x real time, and a client running ahead of the physics would
+drive the contact phases faster than the env's own trials do."""
+SIM_TIME_LIMIT_S = 90.0
+"""The env's time limit runs on simulated time, which a half-speed trial uses twice
+as much of; the runner's own limit (30 s of trial time) is unchanged."""
+
+
+@pytest.fixture(scope="module")
+def sim(ros, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("sim")
+    prefix = ros.namespace("sim").rsplit("/", 1)[0]
+    config = tmp / "sim.yaml"
+    argv = [sys.executable, "-m", "deploy.cli", "sim-server", "--shunt-od-mm", "8", "--vessel-angle-deg", "0",
+            "--seed", str(SEED), "--prefix", prefix, "--write-config", str(config), "--camera-period", "1.0",
+            "--time-limit-s", str(SIM_TIME_LIMIT_S)]  # fmt: skip
+    proc = ros.start(f"sim_server{prefix.replace('/', '_')}", argv, "serving", timeout_s=120)
+    yield ros, prefix, config, tmp
+    proc.kill()
+    proc.wait(timeout=10)
+
+
+def avsi_dvrk(ros, *args: str, timeout: float = 150.0):
+    import subprocess
+
+    return subprocess.run([sys.executable, "-m", "deploy.cli", *args], env=ros.env, cwd=REPO, capture_output=True, text=True, timeout=timeout)
+
+
+def _variant(config, tmp, name: str, edit) -> str:
+    doc = yaml.safe_load(config.read_text())
+    edit(doc)
+    path = tmp / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return str(path)
+
+
+class CommandRecorder:
+    """Every message on both arms' command topics (as the robot would receive them)."""
+
+    def __init__(self, prefix: str) -> None:
+        import geometry_msgs.msg
+        import rospy
+        import sensor_msgs.msg
+        import std_msgs.msg
+
+        from avsi_gym.dvrk.crtk_ros1 import string_stamped_class
+
+        self.lock, self.seen = threading.Lock(), []
+        topics = {"servo_cp": geometry_msgs.msg.PoseStamped, "move_cp": geometry_msgs.msg.PoseStamped, "jaw/move_jp": sensor_msgs.msg.JointState,
+                  "jaw/servo_jp": sensor_msgs.msg.JointState, "hold": std_msgs.msg.Empty, "state_command": string_stamped_class()}  # fmt: skip
+        self.subs = [rospy.Subscriber(f"{prefix}/{arm}/{t}", cls, self._on(f"{arm}/{t}")) for arm in ("PSM1", "PSM2") for t, cls in topics.items()]
+
+    def _on(self, name: str):
+        def callback(msg) -> None:
+            with self.lock:
+                self.seen.append(name)
+
+        return callback
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.unregister()
+
+
+def test_check_reports_and_moves_nothing_then_names_what_is_missing(sim):
+    ros, prefix, config, tmp = sim
+    recorder = CommandRecorder(prefix)
+    try:
+        out = avsi_dvrk(ros, "check", "--config", str(config), timeout=60)
+        assert out.returncode == 0, out.stdout + out.stderr
+        assert "psm1: DISABLED, homed False" in out.stdout and "psm2: DISABLED" in out.stdout
+        assert "camera (ros): 256x256" in out.stdout and "check: OK (nothing was moved)" in out.stdout
+        assert recorder.seen == []
+    finally:
+        recorder.close()
+    missing = _variant(config, tmp, "missing", lambda d: d["arms"]["psm2"].update(namespace="/nobody/PSM2") or d["ros"].update(connect_timeout_s=1.0))
+    out = avsi_dvrk(ros, "check", "--config", missing, "--no-camera", timeout=60)
+    assert out.returncode == 1 and "FAIL psm2: psm2: nothing received yet on measured_cp" in out.stdout, out.stdout
+    closed = _variant(config, tmp, "closed", lambda d: d["ros"].update(master_uri=f"http://127.0.0.1:{free_port()}", connect_timeout_s=1.0))
+    out = avsi_dvrk(ros, "check", "--config", closed, timeout=60)
+    assert out.returncode == 1 and "FAIL ros: no ROS master answers at" in out.stdout, out.stdout
+
+
+def test_dry_run_publishes_nothing(sim):
+    from avsi_gym.dvrk.crtk_ros1 import CrtkArm, CrtkTopics
+
+    ros, prefix, config, tmp = sim
+    for arm in ("PSM1", "PSM2"):  # a dry run reads enabled, homed arms; this test homes them itself
+        client = CrtkArm.connect(arm.lower(), CrtkTopics(namespace=f"{prefix}/{arm}"), timeout_s=15.0)
+        client.home(timeout_s=10.0)
+        client.close()
+    short = _variant(config, tmp, "short", lambda d: d["task"].update(time_limit_s=1.0))
+    recorder = CommandRecorder(prefix)
+    connected, done = [], threading.Event()
+
+    def watch() -> None:  # the runner's publishers do reach the recorder while it runs
+        while not done.is_set():
+            connected.append(sum(s.get_num_connections() for s in recorder.subs))
+            done.wait(0.05)
+
+    watcher = threading.Thread(target=watch)
+    watcher.start()
+    try:
+        out = avsi_dvrk(ros, "run", "--config", short, "--policy", "scripted", "--dry-run", "--run-dir", str(tmp / "dry"))
+        assert out.returncode == 0, out.stdout + out.stderr
+        summary = json.loads((tmp / "dry" / "summary.json").read_text())
+        assert summary["dry_run"] and summary["status"] == "time_limit" and summary["commands_forwarded"]["psm2"] > 0
+        assert max(connected) >= 12  # every command topic of both arms had the runner's publisher
+        assert recorder.seen == []
+    finally:
+        done.set()
+        watcher.join()
+        recorder.close()
+
+
+def test_scripted_trial_against_the_simulator_succeeds(sim):
+    import rospy
+    import std_msgs.msg
+
+    ros, prefix, config, tmp = sim
+    verdicts = []
+    sub = rospy.Subscriber(f"{prefix}/avsi_sim/verdict", std_msgs.msg.String, lambda m: verdicts.append(json.loads(m.data)))
+    recorder = CommandRecorder(prefix)  # the positive control of the dry run's test
+    try:
+        run_dir = tmp / "run"
+        out = avsi_dvrk(ros, "run", "--config", str(config), "--policy", "scripted", "--home", "--speed-scale", SPEED_SCALE, "--run-dir", str(run_dir))
+        assert out.returncode == 0, out.stdout + out.stderr
+        summary = json.loads((run_dir / "summary.json").read_text())
+        assert summary["status"] == "completed" and summary["refusals"] == []
+        assert summary["estimate"]["found"]  # the U-Net found the rim in the served image
+        verdict = wait_for(lambda: verdicts and verdicts[-1], 30.0, "the simulator's verdict")
+        assert verdict["is_success"] is True and verdict["failure_mode"] is None and verdict["terminated"]
+        assert verdict["shunt_od_mm"] == pytest.approx(8.0)
+        assert {"PSM1/servo_cp", "PSM2/servo_cp", "PSM2/jaw/move_jp", "PSM1/hold"} <= set(recorder.seen)
+    finally:
+        sub.unregister()
+        recorder.close()
+    replay = avsi_dvrk(ros, "replay", str(run_dir), timeout=60)
+    assert replay.returncode == 0 and "status: completed" in replay.stdout and (run_dir / "overview.png").is_file()
