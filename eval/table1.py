@@ -446,9 +446,10 @@ def build_parser() -> argparse.ArgumentParser:
                              "model; repeat it to run several on the same seeds, side by side")  # fmt: skip
     parser.add_argument("--perception", default="unet", choices=("unet", "unet-gray", "oracle"),
                         help="how the rim is perceived (default: unet, the paper's pipeline)")  # fmt: skip
-    parser.add_argument("--reuse", type=Path, default=None, metavar="TABLE1_JSON",
+    parser.add_argument("--reuse", type=Path, action="append", default=[], metavar="TABLE1_JSON",
                         help="take the rows of policies already in this table1.json (same trials, seed, "
-                             "perception) instead of running them again, e.g. the scripted baseline")  # fmt: skip
+                             "perception) instead of running them again, e.g. the scripted baseline; "
+                             "repeatable (the first file holding a cell wins)")  # fmt: skip
     parser.add_argument("--out", type=Path, default=Path("results"), help="output folder (default: results/)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
@@ -471,7 +472,7 @@ def run_config(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
         "cells": [c.key for c in args.cells],
         "policy": args.policy,
         "perception": args.perception,
-        "reuse": str(args.reuse) if args.reuse else None,
+        "reuse": [str(p) for p in args.reuse],
         "out": str(args.out),
         "versions": {d: _version(d) for d in ("avsi-gym", "mujoco", "gymnasium", "numpy")},
         "python": platform.python_version(),
@@ -516,7 +517,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.policy = list(dict.fromkeys(args.policy or ["scripted"]))
     config = run_config(args, argv)
     try:
-        reused = reusable_rows(args.reuse, args) if args.reuse else []
+        reused = [row for path in args.reuse for row in reusable_rows(path, args)]
     except ValueError as exc:
         print(f"avsi-eval table1: error: {exc}", file=sys.stderr)
         return 2
@@ -536,7 +537,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             todo = [c for c in args.cells if (policy, c.key) not in done]
             ran = run_table1(todo, args.trials, args.seed, args.workers, policy, args.perception,
                              progress=not args.no_progress) if todo else []  # fmt: skip
-            mine = {row_key(r): r for r in [*reused, *ran] if r.get("policy", "scripted") == policy}
+            mine = {row_key(r): r for r in [*ran, *reversed(reused)] if r.get("policy", "scripted") == policy}
             rows += [mine[c.key] for c in args.cells]
     except KeyboardInterrupt:
         print("\ninterrupted: pending trials cancelled, nothing written", file=sys.stderr)
