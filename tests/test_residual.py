@@ -17,7 +17,7 @@ from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT
 from avsi_gym.envs.reward import RewardWeights
 from eval.trial import make_policy, run_episode
 from policies.loading import SHIPPED_MODELS, PolicyLoadError, load_policy
-from policies.residual import ARM_ALPHA, compose, residual_alpha, residual_observation
+from policies.residual import ARM_ALPHA, INSERTION_ALPHA, compose, residual_alpha, residual_observation
 from policies.scripted import ScriptedPolicy
 from train import residual as train_residual
 
@@ -293,9 +293,6 @@ def test_bad_model_files_give_clear_errors(tmp_path, zero_model):
     SAC("MlpPolicy", residual, buffer_size=100, policy_kwargs={"net_arch": [8]}).save(wide)
     with pytest.raises(PolicyLoadError, match=r"wide\.zip.*14 action dimensions"):
         load_policy(wide, env)
-    if not SHIPPED_MODELS["residual"].is_file():  # the shipped model, before it ships
-        with pytest.raises(FileNotFoundError, match="not there yet"):
-            load_policy("residual", env)
 
 
 @pytest.mark.parametrize("algo", train_residual.ALGOS)
@@ -307,3 +304,14 @@ def test_hyperparameter_files_build_models_for_every_residual_id(algo):
         if "buffer_size" in hp.algo_kwargs:
             hp.algo_kwargs["buffer_size"] = 100  # the shipped 200k would allocate for nothing here
         train_residual.create_model(algo, env, hp, seed=0)
+
+
+def test_the_shipped_residual_loads_with_its_training_metadata():
+    env = gym.make("AVSI/ShuntInsertion-v0", **ORACLE)
+    policy = load_policy("residual", env)
+    assert SHIPPED_MODELS["residual"].is_file() and policy.task == "insertion"
+    np.testing.assert_array_equal(policy.alpha, np.float32(INSERTION_ALPHA))
+    obs, _ = env.reset(seed=SEED)
+    action, _ = policy.predict(obs, episode_start=[True])
+    assert action.shape == (14,) and np.all(np.abs(action) <= 1)
+    env.close()

@@ -11,7 +11,10 @@
 # env_kwargs: training conditions (RL Zoo's --env-kwargs replaces them).
 
 AVSI/InsertionResidual-v0: &insertion
-  n_timesteps: !!float 2e5
+  # The shipped policies/weights/residual_insertion_sac.zip is the 30k-step evaluation's
+  # best model of a run stopped at 45.7k steps (README, "Residual RL"); later evaluations
+  # did not improve on it.
+  n_timesteps: !!float 3e4
   policy: MlpPolicy
   n_envs: 2
   env_kwargs:
