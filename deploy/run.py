@@ -134,13 +134,11 @@ def _run(args, config, context, policy) -> int:
 
 
 def _perception(args):
-    """The envs' pipeline (``AVSIEnv._rim_pipeline``): the shipped U-Net and the painted rim's thickness."""
-    from avsi_gym.perception.pipeline import RimPerception
-    from avsi_gym.perception.render import PAINTED_RIM_THICKNESS
-    from avsi_gym.perception.segmenter import load_segmenter
+    """The envs' pipeline (the shipped U-Net and the painted rim's thickness, unless overridden)."""
+    from avsi_gym.perception.pipeline import load_rim_perception
 
-    thickness = PAINTED_RIM_THICKNESS if args.rim_thickness_mm is None else args.rim_thickness_mm * 1e-3
-    return RimPerception(load_segmenter(args.perception), rim_thickness=thickness)
+    thickness = None if args.rim_thickness_mm is None else args.rim_thickness_mm * 1e-3
+    return load_rim_perception(args.perception, rim_thickness=thickness)
 
 
 if __name__ == "__main__":

@@ -29,7 +29,7 @@ from avsi_gym.motion import (
 from avsi_gym.outcome import shunt_enclosure
 from avsi_gym.perception.frames import RGBDFrame
 from avsi_gym.perception.oracle import OraclePerception, RimEstimate, observe_points
-from avsi_gym.perception.render import PAINTED_RIM_THICKNESS, ROI_CAMERA, capture, structured_light_depth
+from avsi_gym.perception.render import ROI_CAMERA, capture, structured_light_depth
 from avsi_gym.scene.builder import camera_pose, vessel_frame
 from avsi_gym.scene.spec import DEG, MM, NoiseSpec, SceneSpec
 from avsi_gym.scene.vessel import RimIrregularity
@@ -474,7 +474,6 @@ class AVSIEnv(gym.Env):
 def _rim_pipeline(mode: str):
     """The learned pipeline for a perception mode, loaded once per process."""
     # Imported here: torch is needed only when a network perceives.
-    from avsi_gym.perception.pipeline import RimPerception
-    from avsi_gym.perception.segmenter import load_segmenter
+    from avsi_gym.perception.pipeline import load_rim_perception
 
-    return RimPerception(load_segmenter(mode), rim_thickness=PAINTED_RIM_THICKNESS)
+    return load_rim_perception(mode)

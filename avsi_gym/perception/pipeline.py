@@ -143,3 +143,16 @@ class RimPerception:
             return PipelineResult(not_found_estimate(fixed), mask, roi, fit.n_points, fit.n_inliers, fit.reason, timings)
         estimate = RimEstimate(True, circle, plan_grasp(circle, fixed), fixed)
         return PipelineResult(estimate, mask, roi, fit.n_points, fit.n_inliers, "", timings)
+
+
+def load_rim_perception(mode: str = "unet", rim_thickness: float | None = None) -> RimPerception:
+    """The envs' learned pipeline: the shipped weights of ``mode`` (``"unet"`` RGB or
+    ``"unet-gray"``, see ``segmenter.load_segmenter``) and the painted rim band's
+    thickness (``render.PAINTED_RIM_THICKNESS`` unless ``rim_thickness``, m, is given:
+    a real phantom's painted bead may differ)."""
+    from avsi_gym.perception.render import PAINTED_RIM_THICKNESS  # MuJoCo rendering: only when used
+    from avsi_gym.perception.segmenter import load_segmenter
+
+    thickness = PAINTED_RIM_THICKNESS if rim_thickness is None else rim_thickness
+    return RimPerception(load_segmenter(mode), rim_thickness=thickness)
+
