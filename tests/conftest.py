@@ -13,11 +13,12 @@ from dvrk_harness import HOST, Ros, free_port, kill, ros_env
 def ros(tmp_path_factory):
     """``rosmaster --core`` on 127.0.0.1 on a free port, and this process's node on it.
 
-    Skips when rospy cannot be imported ('bash scripts/install_ros.sh' installs it)."""
+    ROS 1 is part of the test set-up (``scripts/setup.sh`` runs ``scripts/install_ros.sh``), so
+    a machine without it fails here, saying how to install it, rather than skipping."""
     try:
         import rospy  # noqa: F401
     except ImportError as exc:
-        pytest.skip(f"ROS 1 cannot be imported ({exc}); 'bash scripts/install_ros.sh' installs it")
+        pytest.fail(f"ROS 1 cannot be imported ({exc}); 'bash scripts/install_ros.sh' installs it", pytrace=False)
     from avsi_gym.dvrk.crtk_ros1 import init_node, wait_for_master
 
     port = free_port()

@@ -26,7 +26,7 @@ from avsi_gym.perception.deproject import deproject
 def _software_realsense(depth_raw: np.ndarray, rgb: np.ndarray, fx: float, units: float):
     """A rs.software_device with a z16 depth and an rgb8 colour stream (identity extrinsics),
     and a function feeding it one frame pair and returning the syncer's frameset."""
-    rs = pytest.importorskip("pyrealsense2")
+    import pyrealsense2 as rs  # in the test extra (needs libusb-1.0-0, which install_ros.sh installs)
     H, W = depth_raw.shape
 
     def intrinsics():

@@ -7,7 +7,8 @@ process is killed at teardown. This process's own ROS node (the client) can
 talk to one master only, for its whole life (rospy's rule), hence one master
 per pytest process.
 
-Skipped only when rospy cannot be imported (``bash scripts/install_ros.sh``).
+Needs ROS 1 (``scripts/setup.sh`` installs it through ``scripts/install_ros.sh``); without it the
+``ros`` fixture fails and says so.
 """
 
 from __future__ import annotations
@@ -20,12 +21,6 @@ import time
 
 import numpy as np
 import pytest
-
-try:
-    import rospy  # noqa: F401
-except ImportError as exc:
-    pytest.skip(f"ROS 1 cannot be imported ({exc}); 'bash scripts/install_ros.sh' installs it", allow_module_level=True)
-
 from dvrk_harness import HOST, REPO, free_port, kill, wait_for
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -258,6 +253,7 @@ class _Recorder:
 
     def __init__(self, topics: CrtkTopics) -> None:
         import geometry_msgs.msg
+        import rospy
         import sensor_msgs.msg
 
         self.lock = threading.Lock()
