@@ -4,9 +4,8 @@ A policy trained in the simulator sees a 38-vector in the simulator's world
 frame (z up from the table) and answers with world-frame setpoint steps. On a
 dVRK every measurement comes in another frame: the rim from the camera, each
 tip pose in its arm's base frame. This module maps them with the calibration
-of dvrk.yaml and builds the *same* vector, entry by entry as
-:meth:`avsi_gym.envs.base.AVSIEnv._get_obs` does (and with its
-:data:`~avsi_gym.envs.observation.OBS_LAYOUT` and ``matrix_to_quat``), and turns
+of dvrk.yaml and builds the *same* vector with the env's own
+:func:`avsi_gym.envs.observation.build_observation`, and turns
 the policy's actions back into per-arm base-frame targets as
 :meth:`~avsi_gym.envs.base.AVSIEnv._apply_arm_action` and
 :meth:`avsi_gym.sim.AVSISim.command_arm` do:
@@ -25,9 +24,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from avsi_gym.dvrk.arm import check_pose, pose, rotation_exp, rotation_vector
-from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT, STAGES, matrix_to_quat
+from avsi_gym.envs.observation import build_observation  # noqa: F401  (the env's own builder, re-exported)
 from avsi_gym.motion import ARM_ACTION_DIM, action_to_jaw
-from avsi_gym.perception.oracle import RimEstimate
 from avsi_gym.scene.spec import MM, ArmSpec
 from avsi_gym.sim import JAW_CLOSED_THRESHOLD
 
@@ -65,41 +63,6 @@ class Calibration:
         U, _, Vt = np.linalg.svd(T[:3, :3])  # keep it exactly rigid after two inversions
         T[:3, :3] = U @ Vt
         return T
-
-
-def build_observation(
-    estimate: RimEstimate,
-    T_world_tip: Mapping[str, np.ndarray],
-    jaws: Mapping[str, float],
-    stage: str,
-    shunt_od_m: float,
-    time_fraction: float,
-) -> np.ndarray:
-    """The 38-vector of ``AVSIEnv._get_obs`` from world-frame quantities (same order, same conventions)."""
-    obs = np.zeros(OBS_DIM)
-
-    def put(name: str, value) -> None:
-        a, b = OBS_LAYOUT[name]
-        obs[a:b] = value
-
-    put("rim_centre", estimate.circle.centre)
-    put("rim_normal", estimate.circle.normal)
-    put("rim_radius", estimate.circle.radius)
-    put("grasp_point", estimate.grasp.grasp_point)
-    put("fixed_point_1", estimate.fixed_points[0])
-    put("fixed_point_2", estimate.fixed_points[1])
-    put("rim_found", float(estimate.found))
-    for name in ARMS:
-        T = np.asarray(T_world_tip[name], dtype=np.float64)
-        put(f"{name}_position", T[:3, 3])
-        put(f"{name}_quat", matrix_to_quat(T[:3, :3]))
-        put(f"{name}_jaw", float(jaws[name]))
-    one_hot = np.zeros(len(STAGES))
-    one_hot[STAGES.index(stage)] = 1.0
-    put("stage", one_hot)
-    put("shunt_od", shunt_od_m)
-    put("time_fraction", min(1.0, max(0.0, float(time_fraction))))
-    return obs
 
 
 @dataclass

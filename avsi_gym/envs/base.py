@@ -16,7 +16,7 @@ import numpy as np
 from gymnasium import spaces
 
 from avsi_gym.camera import CameraFrames, render_frames
-from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT, STAGES, matrix_to_quat, observation_bounds
+from avsi_gym.envs.observation import build_observation, observation_bounds
 from avsi_gym.motion import (
     ARM_ACTION_DIM,
     Phase,
@@ -367,31 +367,15 @@ class AVSIEnv(gym.Env):
 
     # ---------------------------------------------------------- observation
     def _get_obs(self) -> np.ndarray:
-        sim, est = self.sim, self.estimate
-        obs = np.zeros(OBS_DIM)
-
-        def put(name: str, value) -> None:
-            a, b = OBS_LAYOUT[name]
-            obs[a:b] = value
-
-        put("rim_centre", est.circle.centre)
-        put("rim_normal", est.circle.normal)
-        put("rim_radius", est.circle.radius)
-        put("grasp_point", est.grasp.grasp_point)
-        put("fixed_point_1", est.fixed_points[0])
-        put("fixed_point_2", est.fixed_points[1])
-        put("rim_found", float(est.found))
-        for name in ARMS:
-            T = sim.tip_pose(name)
-            put(f"{name}_position", T[:3, 3])
-            put(f"{name}_quat", matrix_to_quat(T[:3, :3]))
-            put(f"{name}_jaw", sim.jaw_angle(name))
-        stage = np.zeros(len(STAGES))
-        stage[STAGES.index(self.stage)] = 1.0
-        put("stage", stage)
-        put("shunt_od", self.scene.shunt.outer_diameter)
-        put("time_fraction", min(1.0, (sim.time - self.t_start) / self.time_limit_s))
-        return obs
+        sim = self.sim
+        return build_observation(
+            self.estimate,
+            {name: sim.tip_pose(name) for name in ARMS},
+            {name: sim.jaw_angle(name) for name in ARMS},
+            self.stage,
+            self.scene.shunt.outer_diameter,
+            (sim.time - self.t_start) / self.time_limit_s,
+        )
 
     def _get_info(self) -> dict[str, Any]:
         sim = self.sim

@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+if TYPE_CHECKING:
+    from avsi_gym.perception.oracle import RimEstimate
+
 STAGES = ("dilation", "insertion", "release")
+OBS_ARMS = ("psm1", "psm2")
+"""The arms in the observation, in order."""
 
 # name -> (start, stop); documented in the envs' docstrings.
 OBS_LAYOUT: dict[str, tuple[int, int]] = {}
@@ -71,6 +78,45 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).ravel())
     return q if q[0] >= 0 else -q
+
+
+def build_observation(
+    estimate: RimEstimate,
+    T_world_tip: Mapping[str, np.ndarray],
+    jaws: Mapping[str, float],
+    stage: str,
+    shunt_od_m: float,
+    time_fraction: float,
+) -> np.ndarray:
+    """The observation vector from world-frame quantities: the envs build theirs with it
+    (``AVSIEnv._get_obs``) and the dVRK runner from calibrated hardware poses.
+
+    ``T_world_tip`` and ``jaws`` (rad) per arm in ``ARMS`` order; ``time_fraction`` is
+    clipped to [0, 1]."""
+    obs = np.zeros(OBS_DIM)
+
+    def put(name: str, value) -> None:
+        a, b = OBS_LAYOUT[name]
+        obs[a:b] = value
+
+    put("rim_centre", estimate.circle.centre)
+    put("rim_normal", estimate.circle.normal)
+    put("rim_radius", estimate.circle.radius)
+    put("grasp_point", estimate.grasp.grasp_point)
+    put("fixed_point_1", estimate.fixed_points[0])
+    put("fixed_point_2", estimate.fixed_points[1])
+    put("rim_found", float(estimate.found))
+    for name in OBS_ARMS:
+        T = np.asarray(T_world_tip[name], dtype=np.float64)
+        put(f"{name}_position", T[:3, 3])
+        put(f"{name}_quat", matrix_to_quat(T[:3, :3]))
+        put(f"{name}_jaw", float(jaws[name]))
+    one_hot = np.zeros(len(STAGES))
+    one_hot[STAGES.index(stage)] = 1.0
+    put("stage", one_hot)
+    put("shunt_od", shunt_od_m)
+    put("time_fraction", min(1.0, max(0.0, float(time_fraction))))
+    return obs
 
 
 @dataclass(frozen=True)
