@@ -28,6 +28,7 @@ import socket
 import threading
 import time
 import xmlrpc.client
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -254,6 +255,67 @@ def msg_to_pose(msg) -> np.ndarray:
 
 
 # ---- the arm ----------------------------------------------------------------
+
+
+class CrtkArmServer:
+    """The robot side of one arm's CRTK topics, as a dVRK console serves them: state
+    out (:meth:`publish`), commands in (the handlers). The fake PSM and the
+    simulator-backed dVRK both serve their arms through it.
+
+    Handlers run on rospy's callback threads: ``on_state_command(str)``,
+    ``on_move_cp(T)``, ``on_servo_cp(T)`` (4x4 in the base frame), ``on_move_jaw(rad)``,
+    ``on_servo_jaw(rad)``, ``on_hold()``. A jaw message without a position gives NaN,
+    which the receiver must refuse.
+    """
+
+    def __init__(
+        self,
+        topics: CrtkTopics,
+        on_state_command: Callable[[str], None],
+        on_move_cp: Callable[[np.ndarray], None],
+        on_servo_cp: Callable[[np.ndarray], None],
+        on_move_jaw: Callable[[float], None],
+        on_servo_jaw: Callable[[float], None],
+        on_hold: Callable[[], None],
+    ) -> None:
+        rospy = import_rospy()
+        import sensor_msgs.msg
+        import std_msgs.msg
+
+        t = topics
+        self._rospy = rospy
+        self._cp, self._OperatingState, self._JointState = cp_message_class(t.cp_type), operating_state_class(), sensor_msgs.msg.JointState
+        self._pubs = {
+            "measured_cp": rospy.Publisher(t.topic("measured_cp"), self._cp, queue_size=1),
+            "setpoint_cp": rospy.Publisher(t.topic("setpoint_cp"), self._cp, queue_size=1),
+            "operating_state": rospy.Publisher(t.topic("operating_state"), self._OperatingState, queue_size=1, latch=True),
+            "jaw_measured_js": rospy.Publisher(t.topic("jaw_measured_js"), self._JointState, queue_size=1),
+        }
+        self._subs = [
+            rospy.Subscriber(t.topic("state_command"), string_stamped_class(), lambda m: on_state_command(m.string)),
+            rospy.Subscriber(t.topic("move_cp"), self._cp, lambda m: on_move_cp(msg_to_pose(m))),
+            rospy.Subscriber(t.topic("servo_cp"), self._cp, lambda m: on_servo_cp(msg_to_pose(m))),
+            rospy.Subscriber(t.topic("jaw_move_jp"), self._JointState, lambda m: on_move_jaw(_first_position(m))),
+            rospy.Subscriber(t.topic("jaw_servo_jp"), self._JointState, lambda m: on_servo_jaw(_first_position(m))),
+            rospy.Subscriber(t.topic("hold"), std_msgs.msg.Empty, lambda m: on_hold()),
+        ]
+
+    def publish(self, T_measured: np.ndarray, T_setpoint: np.ndarray, jaw: float,
+                state: str, homed: bool, busy: bool, stamp=None) -> None:  # fmt: skip
+        """One tick of the arm's state topics, all with one stamp (default: now)."""
+        stamp = self._rospy.Time.now() if stamp is None else stamp
+        self._pubs["measured_cp"].publish(pose_to_msg(T_measured, self._cp, stamp))
+        self._pubs["setpoint_cp"].publish(pose_to_msg(T_setpoint, self._cp, stamp))
+        op = self._OperatingState(state=state, is_homed=homed, is_busy=busy)
+        op.header.stamp = stamp
+        self._pubs["operating_state"].publish(op)
+        js = self._JointState(position=[jaw])
+        js.header.stamp = stamp
+        self._pubs["jaw_measured_js"].publish(js)
+
+
+def _first_position(msg) -> float:
+    return float(msg.position[0]) if len(msg.position) else float("nan")
 
 
 class CrtkArm(Arm):

@@ -133,52 +133,30 @@ class FakePsmNode:
     """A :class:`PsmModel` behind the CRTK topics of one namespace."""
 
     def __init__(self, model: PsmModel, namespace: str, cp_type: str = "PoseStamped") -> None:
-        from avsi_gym.dvrk.crtk_ros1 import (
-            CrtkTopics,
-            cp_message_class,
-            import_rospy,
-            msg_to_pose,
-            operating_state_class,
-            string_stamped_class,
+        from avsi_gym.dvrk.crtk_ros1 import CrtkArmServer, CrtkTopics, import_rospy
+
+        self.model, self._rospy, self._lock = model, import_rospy(), threading.Lock()
+        self.topics = CrtkTopics(namespace=namespace, cp_type=cp_type)
+        locked = self._locked
+        self._server = CrtkArmServer(
+            self.topics,
+            on_state_command=locked(model.command_state),
+            on_move_cp=locked(model.move_cp),
+            on_servo_cp=locked(model.servo_cp),
+            on_move_jaw=locked(model.move_jaw),
+            on_servo_jaw=locked(model.servo_jaw),
+            on_hold=locked(model.hold),
         )
 
-        rospy = import_rospy()
-        import sensor_msgs.msg
-        import std_msgs.msg
-
-        self.model, self._rospy, self._lock = model, rospy, threading.Lock()
-        t = CrtkTopics(namespace=namespace, cp_type=cp_type)
-        self.topics = t
-        cp = cp_message_class(cp_type)
-        self._cp, self._OperatingState, self._JointState = cp, operating_state_class(), sensor_msgs.msg.JointState
-        to_pose = msg_to_pose
-        self._pubs = {
-            "measured_cp": rospy.Publisher(t.topic("measured_cp"), cp, queue_size=1),
-            "setpoint_cp": rospy.Publisher(t.topic("setpoint_cp"), cp, queue_size=1),
-            "operating_state": rospy.Publisher(t.topic("operating_state"), self._OperatingState, queue_size=1, latch=True),
-            "jaw_measured_js": rospy.Publisher(t.topic("jaw_measured_js"), self._JointState, queue_size=1),
-        }
-        locked = self._locked
-        self._subs = [
-            rospy.Subscriber(t.topic("state_command"), string_stamped_class(), locked(lambda m: model.command_state(m.string))),
-            rospy.Subscriber(t.topic("move_cp"), cp, locked(lambda m: model.move_cp(to_pose(m)))),
-            rospy.Subscriber(t.topic("servo_cp"), cp, locked(lambda m: model.servo_cp(to_pose(m)))),
-            rospy.Subscriber(t.topic("jaw_move_jp"), self._JointState, locked(lambda m: model.move_jaw(_first(m.position)))),
-            rospy.Subscriber(t.topic("jaw_servo_jp"), self._JointState, locked(lambda m: model.servo_jaw(_first(m.position)))),
-            rospy.Subscriber(t.topic("hold"), std_msgs.msg.Empty, locked(lambda m: model.hold())),
-        ]
-
     def _locked(self, handler):
-        def callback(msg) -> None:
+        def callback(*args) -> None:
             with self._lock:
-                handler(msg)
+                handler(*args)
 
         return callback
 
     def spin(self, rate_hz: float, duration_s: float | None = None) -> None:
         """Step and publish at ``rate_hz`` until ROS shuts down (or ``duration_s`` passes)."""
-        from avsi_gym.dvrk.crtk_ros1 import pose_to_msg
-
         rospy, period = self._rospy, 1.0 / rate_hz
         start = last = next_tick = time.monotonic()
         while not rospy.is_shutdown() and (duration_s is None or last - start < duration_s):
@@ -186,22 +164,11 @@ class FakePsmNode:
             with self._lock:
                 self.model.step(now - last)
                 T, jaw = self.model.T_setpoint.copy(), self.model.jaw
-                op = self._OperatingState(state=self.model.state, is_homed=self.model.homed, is_busy=self.model.busy)
+                state, homed, busy = self.model.state, self.model.homed, self.model.busy
             last = now
-            stamp = rospy.Time.now()
-            op.header.stamp = stamp
-            self._pubs["measured_cp"].publish(pose_to_msg(T, self._cp, stamp))
-            self._pubs["setpoint_cp"].publish(pose_to_msg(T, self._cp, stamp))
-            self._pubs["operating_state"].publish(op)
-            js = self._JointState(position=[jaw])
-            js.header.stamp = stamp
-            self._pubs["jaw_measured_js"].publish(js)
+            self._server.publish(T, T, jaw, state, homed, busy)
             next_tick += period
             time.sleep(max(next_tick - time.monotonic(), 0.0))
-
-
-def _first(values: Sequence[float]) -> float:
-    return float(values[0]) if len(values) else float("nan")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -250,12 +250,12 @@ class SimDvrk:
         rospy = import_rospy()
         import std_msgs.msg
 
-        handles = {n: self._arm_topics(n) for n in ARMS}
+        servers = {n: self._arm_server(n) for n in ARMS}
         camera_pubs = {k: rospy.Publisher(self.topic(f"camera/{k}"), cls, queue_size=1, latch=True) for k, cls in (
             ("rgb", _msg("sensor_msgs", "Image")), ("depth", _msg("sensor_msgs", "Image")), ("camera_info", _msg("sensor_msgs", "CameraInfo")))}  # fmt: skip
         verdict_pub = rospy.Publisher(self.topic("verdict"), std_msgs.msg.String, queue_size=1, latch=True)
         self._stop = threading.Event()
-        publisher = threading.Thread(target=self._publish_loop, args=(handles,), daemon=True)
+        publisher = threading.Thread(target=self._publish_loop, args=(servers,), daemon=True)
         publisher.start()
         try:
             self._control_loop(camera_pubs, verdict_pub, on_verdict)
@@ -295,49 +295,30 @@ class SimDvrk:
                 next_tick = time.monotonic()
             time.sleep(max(next_tick - time.monotonic(), 0.0))
 
-    def _arm_topics(self, n: str) -> dict[str, Any]:
-        from avsi_gym.dvrk.crtk_ros1 import (
-            CrtkTopics,
-            cp_message_class,
-            import_rospy,
-            msg_to_pose,
-            operating_state_class,
-            string_stamped_class,
-        )
+    def _arm_server(self, n: str):
+        """Arm ``n``'s CRTK topics; motion and jaw commands go to the env's goals, either kind."""
+        from avsi_gym.dvrk.crtk_ros1 import CrtkArmServer, CrtkTopics
 
-        rospy = import_rospy()
-        t = CrtkTopics(namespace=self.namespace(n))
-        cp, JointState, Empty = cp_message_class("PoseStamped"), _msg("sensor_msgs", "JointState"), _msg("std_msgs", "Empty")
         model = self.arms[n].model
 
-        def state_command(m) -> None:
+        def state_command(command: str) -> None:
             with self.lock:
-                model.command_state(m.string)
+                model.command_state(command)
 
-        def first(m) -> float:
-            return float(m.position[0]) if len(m.position) else float("nan")
+        return CrtkArmServer(
+            CrtkTopics(namespace=self.namespace(n)),
+            on_state_command=state_command,
+            on_move_cp=lambda T: self.on_pose(n, T),
+            on_servo_cp=lambda T: self.on_pose(n, T),
+            on_move_jaw=lambda a: self.on_jaw(n, a),
+            on_servo_jaw=lambda a: self.on_jaw(n, a),
+            on_hold=lambda: self.on_hold(n),
+        )
 
-        subs = [
-            rospy.Subscriber(t.topic("state_command"), string_stamped_class(), state_command),
-            rospy.Subscriber(t.topic("move_cp"), cp, lambda m: self.on_pose(n, msg_to_pose(m))),
-            rospy.Subscriber(t.topic("servo_cp"), cp, lambda m: self.on_pose(n, msg_to_pose(m))),
-            rospy.Subscriber(t.topic("jaw_move_jp"), JointState, lambda m: self.on_jaw(n, first(m))),
-            rospy.Subscriber(t.topic("jaw_servo_jp"), JointState, lambda m: self.on_jaw(n, first(m))),
-            rospy.Subscriber(t.topic("hold"), Empty, lambda m: self.on_hold(n)),
-        ]
-        pubs = {
-            "measured_cp": rospy.Publisher(t.topic("measured_cp"), cp, queue_size=1),
-            "setpoint_cp": rospy.Publisher(t.topic("setpoint_cp"), cp, queue_size=1),
-            "operating_state": rospy.Publisher(t.topic("operating_state"), operating_state_class(), queue_size=1, latch=True),
-            "jaw_measured_js": rospy.Publisher(t.topic("jaw_measured_js"), JointState, queue_size=1),
-        }
-        return {"subs": subs, "pubs": pubs}
-
-    def _publish_loop(self, handles: dict[str, dict[str, Any]]) -> None:
-        from avsi_gym.dvrk.crtk_ros1 import cp_message_class, import_rospy, operating_state_class, pose_to_msg
+    def _publish_loop(self, servers: dict[str, Any]) -> None:
+        from avsi_gym.dvrk.crtk_ros1 import import_rospy
 
         rospy = import_rospy()
-        cp, OperatingState, JointState = cp_message_class("PoseStamped"), operating_state_class(), _msg("sensor_msgs", "JointState")
         period = 1.0 / self.publish_hz
         while not rospy.is_shutdown() and not self._stop.is_set():
             with self.lock:
@@ -346,16 +327,7 @@ class SimDvrk:
             stamp = rospy.Time.now()
             for n in ARMS:
                 T_meas, T_set, jaw = snapshot[n]
-                pubs = handles[n]["pubs"]
-                pubs["measured_cp"].publish(pose_to_msg(T_meas, cp, stamp))
-                pubs["setpoint_cp"].publish(pose_to_msg(T_set, cp, stamp))
-                state, homed, busy = ops[n]
-                op = OperatingState(state=state, is_homed=homed, is_busy=busy)
-                op.header.stamp = stamp
-                pubs["operating_state"].publish(op)
-                js = JointState(position=[jaw])
-                js.header.stamp = stamp
-                pubs["jaw_measured_js"].publish(js)
+                servers[n].publish(T_meas, T_set, jaw, *ops[n], stamp=stamp)
             time.sleep(period)
 
 
