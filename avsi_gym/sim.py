@@ -124,6 +124,8 @@ class AVSISim:
         for name, arm in self.arms.items():
             self.data.qpos[self.jaw_qpos[name]] = self.data.qpos[self.jaw_qpos[name] + 1] = 0.5 * arm.jaw_set
         self.events = GraspEvents()
+        self.strain = 0.0
+        """Engineering strain of the most strained wall edge after the last step."""
         self.peak_strain = 0.0
         self._apply_arm_targets()
         for arm in self.arms.values():
@@ -224,7 +226,8 @@ class AVSISim:
         mujoco.mj_step(self.model, self.data, nstep=n_substeps)
         self._check_stable()
         self._update_grasps()
-        self.peak_strain = max(self.peak_strain, float(self.edge_strain().max()))
+        self.strain = float(self.edge_strain().max())
+        self.peak_strain = max(self.peak_strain, self.strain)
 
     def _check_stable(self) -> None:
         d = self.data

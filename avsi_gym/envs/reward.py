@@ -132,8 +132,8 @@ def progress_potential(env, weights: RewardWeights = RewardWeights()) -> float:
 
 def strain_excess(env, weights: RewardWeights = RewardWeights()) -> float:
     """How far the most strained wall edge is above ``strain_limit`` now, capped at 1."""
-    peak_now = float(env.sim.edge_strain().max())
-    return float(np.clip(peak_now - weights.strain_limit, 0.0, 1.0))
+    # The simulator measures it after every step (for the peak strain): no second pass here.
+    return float(np.clip(env.sim.strain - weights.strain_limit, 0.0, 1.0))
 
 
 class ShapedReward:
