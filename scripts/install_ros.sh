@@ -12,7 +12,7 @@
 # Idempotent: packages already installed are not fetched again (no apt-get update
 # then), and the .pth file is rewritten with the same line. Skips with a message
 # and exit 0 where it cannot install (not root, not Debian, no apt-get): the
-# ROS tests then skip, saying that rospy cannot be imported.
+# ROS tests then fail, saying that rospy cannot be imported and how to install it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
