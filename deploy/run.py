@@ -91,11 +91,12 @@ def _load_policy(args, context):
 def _run(args, config, context, policy) -> int:
     from avsi_gym.dvrk.arm import ArmError
     from avsi_gym.dvrk.camera import CameraError, open_camera
-    from avsi_gym.dvrk.check import connect_arms
+    from avsi_gym.dvrk.check import connect_arms, connect_clock
     from avsi_gym.dvrk.runner import RunLog, Runner
 
     try:
-        arms = connect_arms(config)
+        clock = connect_clock(config)
+        arms = connect_arms(config, clock)
     except ArmError as exc:
         print(f"avsi-dvrk run: {exc}", file=sys.stderr)
         return 1
@@ -115,6 +116,8 @@ def _run(args, config, context, policy) -> int:
             confirm=terminal_confirm if args.confirm_each else None,
             home=args.home,
             seed=args.seed,
+            clock=clock.now,
+            sleep=clock.sleep,
         )
         print(f"avsi-dvrk run: {'DRY RUN, nothing is sent; ' if args.dry_run else ''}logging to {log.dir}", flush=True)
         summary = runner.run()
@@ -126,6 +129,7 @@ def _run(args, config, context, policy) -> int:
             camera.close()
         for arm in arms.values():
             arm.close()
+        clock.close()
     print(f"avsi-dvrk run: {summary['status']}: {summary['detail']} ({summary['ticks']} ticks, {summary['wall_time_s']:.1f} s); {log.dir}", flush=True)
     for r in summary["refusals"]:
         print(f"  refused: {r['arm']} {r['command']} by {r['rule']}: {r['detail']}")

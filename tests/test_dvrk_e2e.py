@@ -18,13 +18,9 @@ import yaml
 from dvrk_harness import REPO, free_port, wait_for
 
 SEED = 1  # the scripted controller succeeds on this 8 mm / 0 deg scene in the env (test_dvrk_observation)
-SPEED_SCALE = "0.5"
-"""The trial is played at half the envs' speed: on 2 shared cores the server steps
-the env at 0.7-0.9 x real time, and a client running ahead of the physics would
-drive the contact phases faster than the env's own trials do."""
-SIM_TIME_LIMIT_S = 90.0
-"""The env's time limit runs on simulated time, which a half-speed trial uses twice
-as much of; the runner's own limit (30 s of trial time) is unchanged."""
+RUN_TIMEOUT_S = 600.0
+"""Wall seconds for the whole run. The runner ticks on the simulator's published clock, so a
+slow machine makes the 30 s trial take longer instead of changing it; this only catches a hang."""
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +29,7 @@ def sim(ros, tmp_path_factory):
     prefix = ros.namespace("sim").rsplit("/", 1)[0]
     config = tmp / "sim.yaml"
     argv = [sys.executable, "-m", "deploy.cli", "sim-server", "--shunt-od-mm", "8", "--vessel-angle-deg", "0",
-            "--seed", str(SEED), "--prefix", prefix, "--write-config", str(config), "--camera-period", "1.0",
-            "--time-limit-s", str(SIM_TIME_LIMIT_S)]  # fmt: skip
+            "--seed", str(SEED), "--prefix", prefix, "--write-config", str(config), "--camera-period", "1.0"]  # fmt: skip
     proc = ros.start(f"sim_server{prefix.replace('/', '_')}", argv, "serving", timeout_s=120)
     yield ros, prefix, config, tmp
     proc.kill()
@@ -144,7 +139,7 @@ def test_scripted_trial_against_the_simulator_succeeds(sim):
     recorder = CommandRecorder(prefix)  # the positive control of the dry run's test
     try:
         run_dir = tmp / "run"
-        out = avsi_dvrk(ros, "run", "--config", str(config), "--policy", "scripted", "--home", "--speed-scale", SPEED_SCALE, "--run-dir", str(run_dir))
+        out = avsi_dvrk(ros, "run", "--config", str(config), "--policy", "scripted", "--home", "--run-dir", str(run_dir), timeout=RUN_TIMEOUT_S)
         assert out.returncode == 0, out.stdout + out.stderr
         summary = json.loads((run_dir / "summary.json").read_text())
         assert summary["status"] == "completed" and summary["refusals"] == []

@@ -4,6 +4,7 @@
     crtk_ros1.py    that interface over CRTK topics through ROS 1 (rospy, imported lazily)
     safety.py       the safety layer between a policy and the arms (pure numpy)
     config.py       dvrk.yaml: calibration, limits, topics, task; validated on load
+    clock.py        the run's clock: the wall clock, or the sim-server's simulated time
     camera.py       RGBD cameras: RealSense, Zivid, ROS image topics, replay
     observation.py  the envs' observation and action semantics through the calibration
     runner.py       one trial: camera -> perception -> policy -> safety -> arms, logged

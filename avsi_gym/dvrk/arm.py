@@ -43,14 +43,15 @@ class ArmState:
     """What one arm last reported.
 
     ``stamp`` is the robot's own time stamp of ``measured_cp`` (ROS time, s);
-    ``received`` is :func:`time.monotonic` in this process when it arrived.
-    Staleness is judged on ``received``: the robot's clock may differ from ours.
+    ``received`` is when it arrived here, on the run's clock (:mod:`avsi_gym.dvrk.clock`:
+    :func:`time.monotonic` for a robot). Staleness is judged on ``received``: the
+    robot's clock may differ from ours.
     """
 
     T_base_tip: np.ndarray  # (4, 4) measured tip pose, metres
     jaw: float  # measured jaw angle, rad
     stamp: float  # s, robot clock
-    received: float  # s, time.monotonic() here
+    received: float  # s, the run's clock here
     enabled: bool
     homed: bool
     busy: bool
@@ -62,7 +63,7 @@ class ArmState:
         return self.T_base_tip[:3, 3]
 
     def age(self, now: float | None = None) -> float:
-        """Seconds since this state arrived (on the :func:`time.monotonic` clock)."""
+        """Seconds since this state arrived; ``now`` on the clock of ``received`` (default :func:`time.monotonic`)."""
         return (time.monotonic() if now is None else now) - self.received
 
 

@@ -12,29 +12,39 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from avsi_gym.dvrk.clock import Clock, open_clock
 from avsi_gym.dvrk.config import DvrkConfig
 
 
-def connect_arms(config: DvrkConfig) -> dict:
-    """A connected :class:`~avsi_gym.dvrk.crtk_ros1.CrtkArm` per arm of the config (``ArmError`` naming the first that fails)."""
-    from avsi_gym.dvrk.crtk_ros1 import CrtkArm, init_node
+def connect_arms(config: DvrkConfig, clock: Clock) -> dict:
+    """A connected :class:`~avsi_gym.dvrk.crtk_ros1.CrtkArm` per arm of the config, stamping
+    states on ``clock`` (:func:`connect_clock`); ``ArmError`` naming the first that fails."""
+    from avsi_gym.dvrk.crtk_ros1 import CrtkArm
 
-    init_node(master_uri=config.master_uri, timeout_s=config.connect_timeout_s)
     arms = {}
     try:
         for name, arm in config.arms.items():
-            arms[name] = CrtkArm.connect(name, arm.topics, config.master_uri, config.connect_timeout_s)
+            arms[name] = CrtkArm.connect(name, arm.topics, config.master_uri, config.connect_timeout_s, clock=clock.now)
     except BaseException:
         for arm in arms.values():
             arm.close()
         raise
     return arms
+
+
+def connect_clock(config: DvrkConfig) -> Clock:
+    """Start the ROS node and open the run's clock (:mod:`avsi_gym.dvrk.clock`); ``ArmError`` if either fails."""
+    from avsi_gym.dvrk.crtk_ros1 import init_node
+
+    init_node(master_uri=config.master_uri, timeout_s=config.connect_timeout_s)
+    return open_clock(config.clock_topic, config.connect_timeout_s)
 
 
 def _mm(v: np.ndarray) -> str:
@@ -52,19 +62,20 @@ def report_calibration(config: DvrkConfig) -> list[str]:
     return lines
 
 
-def report_arm(config: DvrkConfig, name: str, arm) -> tuple[bool, list[str]]:
+def report_arm(config: DvrkConfig, name: str, arm, clock: Clock) -> tuple[bool, list[str]]:
     s = arm.state()
+    age = s.age(clock.now())
     lim = config.arms[name].limits
     p = s.position
     inside = bool(((p >= lim.workspace_min) & (p <= lim.workspace_max)).all())
     ready = s.enabled and s.homed
     lines = [
-        f"{name}: {s.operating_state}, homed {s.homed}, busy {s.busy}, state {s.age() * 1e3:.0f} ms old"
+        f"{name}: {s.operating_state}, homed {s.homed}, busy {s.busy}, state {age * 1e3:.0f} ms old"
         + ("" if ready else "  (enable and home it before a run: dVRK console, or 'avsi-dvrk run --home')"),
         f"  tip {_mm(p)} in its base frame, {_mm((config.T_world_base(name) @ s.T_base_tip)[:3, 3])} in the world; jaw {math.degrees(s.jaw):.1f} deg",
         f"  tip {'inside' if inside else 'OUTSIDE'} its safety workspace {_mm(lim.workspace_min)} .. {_mm(lim.workspace_max)}",
     ]
-    return inside and s.age() <= config.stale_after_s, lines
+    return inside and age <= config.stale_after_s, lines
 
 
 def report_camera(config: DvrkConfig) -> list[str]:
@@ -93,7 +104,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from avsi_gym.dvrk.arm import ArmError
     from avsi_gym.dvrk.camera import CameraError
     from avsi_gym.dvrk.config import ConfigError, load_config
-    from avsi_gym.dvrk.crtk_ros1 import CrtkArm, init_node
+    from avsi_gym.dvrk.crtk_ros1 import CrtkArm
 
     try:
         config = load_config(args.config)
@@ -103,21 +114,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     for line in report_calibration(config):
         print(line)
     try:
-        uri = init_node(master_uri=config.master_uri, timeout_s=config.connect_timeout_s)
+        clock = connect_clock(config)
     except ArmError as exc:
         print(f"FAIL ros: {exc}")
         return 1
-    print(f"ros master: {uri}")
+    print(f"ros master: {os.environ['ROS_MASTER_URI']}; clock: {clock.name}")
     ok = True
     for name, arm_config in config.arms.items():
         try:
-            arm = CrtkArm.connect(name, arm_config.topics, config.master_uri, config.connect_timeout_s)
+            arm = CrtkArm.connect(name, arm_config.topics, config.master_uri, config.connect_timeout_s, clock=clock.now)
         except ArmError as exc:
             print(f"FAIL {name}: {exc}")
             ok = False
             continue
         try:
-            good, lines = report_arm(config, name, arm)
+            good, lines = report_arm(config, name, arm, clock)
             ok &= good
             print("\n".join(lines))
         finally:

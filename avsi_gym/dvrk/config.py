@@ -72,6 +72,7 @@ class DvrkConfig:
     path: Path | None
     master_uri: str | None  # None: $ROS_MASTER_URI
     connect_timeout_s: float
+    clock_topic: str | None  # None: the wall clock (a robot); a rosgraph_msgs/Clock topic (a simulator), see dvrk.clock
     rate_hz: float
     stale_after_s: float
     arms: dict[str, ArmConfig]
@@ -116,7 +117,7 @@ def parse_config(data: Any, source: str = "dvrk.yaml", path: Path | None = None)
     root = _Node(data, source, "")
     root.keys(required=("arms", "calibration", "camera", "fixed_points"), optional=("ros", "control", "task"))
     ros = root.child("ros", {})
-    ros.keys(optional=("master_uri", "connect_timeout_s"))
+    ros.keys(optional=("master_uri", "connect_timeout_s", "clock_topic"))
     control = root.child("control", {})
     control.keys(optional=("rate_hz", "stale_after_s"))
     rate_hz = control.number("rate_hz", 10.0, low=0.1, high=200.0, unit="Hz")
@@ -133,6 +134,7 @@ def parse_config(data: Any, source: str = "dvrk.yaml", path: Path | None = None)
         path=path,
         master_uri=ros.string("master_uri", None),
         connect_timeout_s=ros.number("connect_timeout_s", 5.0, low=0.1, high=120.0, unit="s"),
+        clock_topic=_clock_topic(ros),
         rate_hz=rate_hz,
         stale_after_s=control.number("stale_after_s", 0.05, low=0.005, high=1.0, unit="s"),
         arms=arms,
@@ -143,6 +145,13 @@ def parse_config(data: Any, source: str = "dvrk.yaml", path: Path | None = None)
         shunt_od_m=task.number("shunt_od_m", 0.014, low=0.002, high=0.03, unit="m"),
         time_limit_s=task.number("time_limit_s", 30.0, low=0.1, high=600.0, unit="s"),
     )
+
+
+def _clock_topic(ros: _Node) -> str | None:
+    topic = ros.string("clock_topic", None)
+    if topic is not None and not topic.startswith("/"):
+        ros.fail(f"must be an absolute topic name (starting with /), got {topic!r}", "clock_topic")
+    return topic
 
 
 def _world_camera(calibration: _Node) -> np.ndarray:

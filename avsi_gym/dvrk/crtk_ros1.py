@@ -321,10 +321,11 @@ def _first_position(msg) -> float:
 class CrtkArm(Arm):
     """One dVRK arm through its CRTK topics. Call :func:`init_node` first (or let ``connect`` do it)."""
 
-    def __init__(self, name: str, topics: CrtkTopics, expected_period_s: float = 0.01) -> None:
+    def __init__(self, name: str, topics: CrtkTopics, expected_period_s: float = 0.01, clock: Callable[[], float] = time.monotonic) -> None:
         self.name = name
         self.topics = topics
         self.expected_period_s = expected_period_s
+        self.clock = clock  # stamps ArmState.received: the run's clock (dvrk.clock)
         self._rospy = import_rospy()
         import sensor_msgs.msg
         import std_msgs.msg
@@ -368,10 +369,11 @@ class CrtkArm(Arm):
         master_uri: str | None = None,
         timeout_s: float = 5.0,
         expected_period_s: float = 0.01,
+        clock: Callable[[], float] = time.monotonic,
     ) -> CrtkArm:
         """Start the node if needed, subscribe, and wait until the arm talks and listens."""
         init_node(master_uri=master_uri, timeout_s=timeout_s)
-        arm = cls(name, topics, expected_period_s)
+        arm = cls(name, topics, expected_period_s, clock)
         try:
             arm.wait_connected(timeout_s)
         except BaseException:
@@ -383,12 +385,12 @@ class CrtkArm(Arm):
 
     def _on_measured_cp(self, msg) -> None:
         with self._cond:
-            self._measured = (msg_to_pose(msg), msg.header.stamp.to_sec(), time.monotonic())
+            self._measured = (msg_to_pose(msg), msg.header.stamp.to_sec(), self.clock())
             self._cond.notify_all()
 
     def _on_setpoint_cp(self, msg) -> None:
         with self._cond:
-            self._setpoint = (msg_to_pose(msg), time.monotonic())
+            self._setpoint = (msg_to_pose(msg), self.clock())
 
     def _on_operating_state(self, msg) -> None:
         with self._cond:
@@ -519,7 +521,7 @@ class CrtkArm(Arm):
                 self._pubs["hold"].publish(self._Empty())
             with self._cond:
                 fresh = 10 * self.expected_period_s
-                if self._setpoint is not None and time.monotonic() - self._setpoint[1] < fresh:
+                if self._setpoint is not None and self.clock() - self._setpoint[1] < fresh:
                     T = self._setpoint[0]
                 elif self._measured is not None:
                     T = self._measured[0]

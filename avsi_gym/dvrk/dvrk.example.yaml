@@ -6,6 +6,8 @@
 ros:
   master_uri: null            # null: use $ROS_MASTER_URI (e.g. http://127.0.0.1:11311)
   connect_timeout_s: 5.0      # give up on the master and on each arm after this long
+  clock_topic: null           # null on a robot (the wall clock); the sim-server's config names its
+                              # rosgraph_msgs/Clock topic, so the run ticks on simulated time
 
 control:
   rate_hz: 10.0               # policy -> safety -> arms rate

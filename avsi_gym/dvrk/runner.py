@@ -2,7 +2,7 @@
 
     frame = camera.capture()                       once, at the start (the paper perceives once)
     estimate = perception.run(frame, fixed points)  the env's own RimPerception and weights
-    every tick (1 / rate_hz of wall time):
+    every tick (1 / rate_hz on the run's clock):
         states -> world poses -> stage -> 38-vector observation (exactly the env's)
         policy.predict -> action -> world setpoints (env semantics) -> base-frame targets
         [--confirm-each: ask] -> SafetyLayer -> servo_cp / jaw move_jp
@@ -26,6 +26,9 @@ Time: one tick moves the setpoints as one env step of ``context.control_dt``.
 ``control_dt = speed_scale / rate_hz``: at ``speed_scale`` 1 the arms move at
 the envs' speeds, below 1 the same trajectory is played slower (the policy,
 its dwell times and the time limit all run on tick time, not wall time).
+The ticks, the safety layer's speed and stale-state rules and the arms' receive
+stamps read one clock (:mod:`avsi_gym.dvrk.clock`): the wall clock for a robot,
+the simulator's published time against ``avsi-dvrk sim-server``.
 """
 
 from __future__ import annotations
@@ -238,7 +241,7 @@ class Runner:
 
     def run(self) -> dict:
         """The trial, ending with both arms held whatever happens; returns the summary."""
-        started, t0 = datetime.now(timezone.utc), self.clock()
+        started, t0, wall0 = datetime.now(timezone.utc), self.clock(), time.monotonic()
         status, detail = "error", ""
         try:
             with self.layer:
@@ -264,7 +267,8 @@ class Runner:
             rate_hz=self.config.rate_hz,
             control_dt=self.context.control_dt,
             policy_time_s=self.ticks * self.context.control_dt,
-            wall_time_s=self.clock() - t0,
+            clock_time_s=self.clock() - t0,  # on the run's clock: the simulator's time against a sim-server
+            wall_time_s=time.monotonic() - wall0,
             started_utc=started.isoformat(),
             estimate=None if self.estimate is None else estimate_record(self.estimate),
             refusals=[{"arm": r.arm, "command": r.command, "rule": r.rule, "detail": r.detail} for r in self.layer.refusals],

@@ -11,7 +11,7 @@ Design: it wraps ``AVSI/ShuntInsertion-v0`` (oracle perception, for the env's
 own bookkeeping only: the runner perceives from the served images). Each arm's
 base frame is placed somewhere in the world (:func:`base_frames`, deliberately
 not the identity) and every pose on the wire is in it. Each control tick
-(``control_dt`` of wall time) the latest commanded pose (``servo_cp`` or
+(``control_dt``, at most as fast as real time) the latest commanded pose (``servo_cp`` or
 ``move_cp``, base frame) is turned into the env action that moves the arm's
 setpoint toward it at most at the env's speed (clipped to [-1, 1]), the latest
 jaw goal into the jaw action, and the env steps: its physics, stage logic,
@@ -26,6 +26,14 @@ state machine); motion is ignored until enabled and homed, as the dVRK does.
 Measured poses are the env's *measured* tips (``sim.tip_pose``: the arm's
 hand-eye calibration error included), published at ``publish_hz`` by their own
 thread, so a long env step (the env's retract-and-settle) does not starve them.
+
+Time: the simulation falls behind real time on a loaded machine (a rendered
+camera frame costs a few hundred ms of the loop). So simulated time, one
+``control_dt`` per tick, is published on ``<prefix>/avsi_sim/clock``
+(``rosgraph_msgs/Clock``), stamps every state message, and is named as
+``ros.clock_topic`` in the written config: the runner ticks on it
+(:mod:`avsi_gym.dvrk.clock`), so a trial plays out the same on a slow machine,
+only slower.
 """
 
 from __future__ import annotations
@@ -111,6 +119,7 @@ class SimDvrk:
         self.lock = threading.Lock()
         self.started = False
         self.steps, self.wall_started = 0, None
+        self.sim_time = 0.0  # s, published on the clock topic: the runner's ticks follow it (dvrk.clock)
         self.verdict: dict[str, Any] | None = None
         self._snapshot = self._read_state()
 
@@ -147,7 +156,7 @@ class SimDvrk:
             }
         fixed_cam = sim.holder_points() @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
         return {
-            "ros": {"master_uri": master_uri, "connect_timeout_s": 10.0},
+            "ros": {"master_uri": master_uri, "connect_timeout_s": 10.0, "clock_topic": self.topic("clock")},
             "control": {"rate_hz": round(1.0 / base.control_dt, 6), "stale_after_s": 0.25},
             "arms": arms,
             "task": {"shunt_od_m": float(base.scene.shunt.outer_diameter), "time_limit_s": float(base.time_limit_s)},
@@ -254,6 +263,7 @@ class SimDvrk:
         camera_pubs = {k: rospy.Publisher(self.topic(f"camera/{k}"), cls, queue_size=1, latch=True) for k, cls in (
             ("rgb", _msg("sensor_msgs", "Image")), ("depth", _msg("sensor_msgs", "Image")), ("camera_info", _msg("sensor_msgs", "CameraInfo")))}  # fmt: skip
         verdict_pub = rospy.Publisher(self.topic("verdict"), std_msgs.msg.String, queue_size=1, latch=True)
+        self._clock_pub = rospy.Publisher(self.topic("clock"), _msg("rosgraph_msgs", "Clock"), queue_size=10)
         self._stop = threading.Event()
         publisher = threading.Thread(target=self._publish_loop, args=(servers,), daemon=True)
         publisher.start()
@@ -285,6 +295,7 @@ class SimDvrk:
                 camera_pubs["camera_info"].publish(encode_camera_info(frame.K, w, h, stamp))
                 last_frame = now
             self.tick(dt)
+            self._advance_clock(rospy, dt)
             if self.verdict is not None and not verdict_sent:
                 verdict_pub.publish(std_msgs.msg.String(data=json.dumps(self.verdict)))
                 verdict_sent = True
@@ -294,6 +305,13 @@ class SimDvrk:
             if time.monotonic() - next_tick > dt:
                 next_tick = time.monotonic()
             time.sleep(max(next_tick - time.monotonic(), 0.0))
+
+    def _advance_clock(self, rospy, dt: float) -> None:
+        """Simulated time moves one control step per loop, however long the loop took."""
+        with self.lock:
+            self.sim_time += dt
+            now = rospy.Time.from_sec(self.sim_time)
+        self._clock_pub.publish(_msg("rosgraph_msgs", "Clock")(clock=now))
 
     def _arm_server(self, n: str):
         """Arm ``n``'s CRTK topics; motion and jaw commands go to the env's goals, either kind."""
@@ -324,7 +342,7 @@ class SimDvrk:
             with self.lock:
                 snapshot = dict(self._snapshot)
                 ops = {n: (s.model.state, s.model.homed, s.model.busy) for n, s in self.arms.items()}
-            stamp = rospy.Time.now()
+                stamp = rospy.Time.from_sec(self.sim_time)  # the robot's stamps are on its (simulated) clock
             for n in ARMS:
                 T_meas, T_set, jaw = snapshot[n]
                 servers[n].publish(T_meas, T_set, jaw, *ops[n], stamp=stamp)
