@@ -275,7 +275,14 @@ def build_mjcf(spec: SceneSpec, irregularity: RimIrregularity | None = None) -> 
     xml = f"""<mujoco model="avsi">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{spec.timestep:g}" integrator="discrete" solver="{spec.solver}" iterations="30"
-          ls_iterations="12" cone="{spec.cone}"/>
+          ls_iterations="12" cone="{spec.cone}">
+    <!-- Speculative contacts: a released shunt falls and bounces at up to ~0.8 m/s, 3 mm per
+         4 ms step, and without them sank up to 6 mm into the mount cup's walls or the vessel
+         wall within one step, then was fired out of the vessel by the stiff contact (most
+         of the S failures at 30 deg / 8 mm). Nothing else in the scene moves fast enough to
+         be affected. -->
+    <flag speculative="enable"/>
+  </option>
   <default>
     <!-- Direct stiffness (per unit mass) for every contact: MuJoCo scales the default
          time-constant form by the tiny masses of the vertices and the shunt, which let

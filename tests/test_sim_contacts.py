@@ -1,0 +1,49 @@
+"""Contacts of the released shunt: thrown at the mount cup's wall, it neither sinks into it nor is fired out."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from avsi_gym.scene.builder import vessel_frame
+from avsi_gym.scene.spec import DEG, MM, SceneSpec, ShuntSpec
+from avsi_gym.sim import AVSISim
+
+
+def _throw_shunt(speed_m_s: float, vessel_angle_deg: float = 30.0, steps: int = 100) -> tuple[float, float]:
+    """Release an 8 mm shunt upright at the bottom of the lumen, moving sideways at ``speed_m_s``
+    toward the downhill cup wall; returns (deepest overlap with the cup, height of its grip
+    point above the rim centre along the vessel axis at the end), m."""
+    spec = SceneSpec(vessel_angle=vessel_angle_deg * DEG, shunt=ShuntSpec(outer_diameter=8.0 * MM))
+    sim = AVSISim(spec)
+    m, d = sim.model, sim.data
+    d.eq_active[sim.shunt_weld] = 0
+    R, p0 = vessel_frame(spec)
+    sh, v = spec.shunt, spec.vessel
+    grip_v = np.array([0.0, 0.0, -v.lumen_depth + 1.0 * MM + (sh.length - sh.grip_offset)])
+    adr, dof = sim.shunt_free_qpos, int(m.jnt_dofadr[m.joint("shunt_free").id])
+    d.qpos[adr : adr + 3] = p0 + R @ grip_v
+    mujoco.mju_mat2Quat(d.qpos[adr + 3 : adr + 7], R.ravel())
+    d.qvel[dof : dof + 3] = speed_m_s * (R @ np.array([0.0, -1.0, 0.0]))  # -y in the vessel frame is downhill
+    d.qvel[dof + 3 : dof + 6] = 0.0
+    shunt_geom = m.geom("shunt_wall").id
+    mount = m.body("vessel_mount").id
+    deepest = 0.0
+    for _ in range(steps):
+        mujoco.mj_step(m, d)
+        for c in d.contact[: d.ncon]:
+            other = c.geom[1] if c.geom[0] == shunt_geom else c.geom[0] if c.geom[1] == shunt_geom else -1
+            if other >= 0 and m.geom_bodyid[other] == mount:
+                deepest = min(deepest, float(c.dist))
+    height = float((R.T @ (d.xpos[sim.shunt_body] - p0))[2])
+    return -deepest, height
+
+
+@pytest.mark.parametrize("speed", [0.3, 0.4, 0.5, 0.6, 0.7, 0.8])
+def test_a_thrown_shunt_neither_sinks_into_the_cup_nor_is_fired_out(speed):
+    """Up to the ~0.8 m/s a released shunt reaches when it falls and bounces in the lumen
+    (without speculative contacts it sank 1.4-6.2 mm at 0.5-0.7 m/s)."""
+    overlap, height = _throw_shunt(speed)
+    assert overlap < 1.2 * MM, f"the shunt sank {overlap / MM:.2f} mm into the cup wall"
+    assert height < 0.0, f"the shunt was fired out: its grip point is {height / MM:.1f} mm above the rim"
