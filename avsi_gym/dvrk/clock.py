@@ -22,8 +22,10 @@ from typing import Protocol
 
 from avsi_gym.dvrk.arm import ArmError
 
-STALL_TIMEOUT_S = 5.0
-"""Wall seconds without a clock message after which a sleep gives up: the simulator is gone."""
+STALL_TIMEOUT_S = 30.0
+"""Wall seconds without a clock message after which a sleep gives up: the simulator is gone.
+Generous, because a live server also pauses its clock: the env's end-of-trial retract and
+settle is one env step of up to 6.5 simulated seconds, a few wall seconds on a loaded machine."""
 
 
 class ClockStopped(ArmError):
