@@ -263,7 +263,8 @@ class SimDvrk:
         camera_pubs = {k: rospy.Publisher(self.topic(f"camera/{k}"), cls, queue_size=1, latch=True) for k, cls in (
             ("rgb", _msg("sensor_msgs", "Image")), ("depth", _msg("sensor_msgs", "Image")), ("camera_info", _msg("sensor_msgs", "CameraInfo")))}  # fmt: skip
         verdict_pub = rospy.Publisher(self.topic("verdict"), std_msgs.msg.String, queue_size=1, latch=True)
-        self._clock_pub = rospy.Publisher(self.topic("clock"), _msg("rosgraph_msgs", "Clock"), queue_size=10)
+        self._Clock = _msg("rosgraph_msgs", "Clock")
+        self._clock_pub = rospy.Publisher(self.topic("clock"), self._Clock, queue_size=10)
         self._stop = threading.Event()
         publisher = threading.Thread(target=self._publish_loop, args=(servers,), daemon=True)
         publisher.start()
@@ -311,7 +312,7 @@ class SimDvrk:
         with self.lock:
             self.sim_time += dt
             now = rospy.Time.from_sec(self.sim_time)
-        self._clock_pub.publish(_msg("rosgraph_msgs", "Clock")(clock=now))
+        self._clock_pub.publish(self._Clock(clock=now))
 
     def _arm_server(self, n: str):
         """Arm ``n``'s CRTK topics; motion and jaw commands go to the env's goals, either kind."""
