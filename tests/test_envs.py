@@ -242,3 +242,23 @@ def test_camera_frames_deproject_onto_the_scene():
     dist = np.linalg.norm(p_world - rim_centre, axis=1)
     # Every vessel pixel lies on the tube: within its radius + height of the rim centre.
     assert np.percentile(dist, 95) < 0.025
+
+
+def test_grid_fraction_draws_table1_conditions_and_zero_changes_nothing():
+    def conditions(env, seeds):
+        out = []
+        for seed in seeds:
+            env.reset(seed=seed)
+            scene = env.unwrapped.scene
+            out.append((round(scene.shunt.outer_diameter * 1e3, 9), round(float(np.rad2deg(scene.vessel_angle)), 9)))
+        return out
+
+    seeds = range(12)
+    uniform = conditions(make("AVSI/ShuntInsertion-v0", randomize=True, perception="oracle"), seeds)
+    zero = conditions(make("AVSI/ShuntInsertion-v0", randomize=True, grid_fraction=0.0, perception="oracle"), seeds)
+    assert zero == uniform
+    grid = conditions(make("AVSI/ShuntInsertion-v0", randomize=True, grid_fraction=1.0, perception="oracle"), seeds)
+    assert all(od in (8.0, 14.0) and angle in (0.0, 15.0, 30.0) for od, angle in grid)
+    assert len(set(grid)) > 2
+    with pytest.raises(ValueError, match="grid_fraction"):
+        make("AVSI/Insertion-v0", grid_fraction=1.5)

@@ -55,6 +55,7 @@ CONSTRUCTOR_TABLE = """
 | `vessel_angle_deg` | 0.0        | vessel tilt about world x, 0-45 deg (paper: 0, 15, 30) |
 | `perception`       | `"unet"`   | the paper's pipeline on the rendered RGBD frame (segmentation, deprojection, RANSAC): `"unet"` (RGB weights), `"unet-gray"` (grayscale twin); `"oracle"`: the true rim seen through the depth noise |
 | `randomize`        | False      | domain randomisation: angle U(0, 30) deg, OD U(8, 14) mm, latex stiffness x U(0.8, 1.25), friction x U(0.8, 1.2) |
+| `grid_fraction`    | 0.0        | with `randomize`: the share of episodes whose angle and OD are instead drawn from the paper's Table I grid ({0, 15, 30} deg x {8, 14} mm), the range's hard edges |
 | `noise`            | True       | the paper's error sources: depth noise, arm calibration, rim irregularity, holder jitter |
 | `render_mode`      | None       | `"rgb_array"`, `"depth_array"` (metres) or `"rgbd_tuple"` from the paper's camera |
 | `width`, `height`  | 320, 200   | render resolution |

@@ -38,6 +38,9 @@ from avsi_gym.sim import AVSISim, SimUnstable
 ARMS = ("psm1", "psm2")
 CAMERA = "paper_cam"
 PERCEPTION_MODES = ("unet", "unet-gray", "oracle")
+# The paper's Table I conditions: with `grid_fraction`, randomised episodes on its hard edges.
+RANDOMIZE_GRID_OD_MM = (8.0, 14.0)
+RANDOMIZE_GRID_ANGLE_DEG = (0.0, 15.0, 30.0)
 """``unet``: the paper's pipeline on the rendered RGBD frame with the shipped RGB
 weights; ``unet-gray``: the grayscale twin; ``oracle``: the true rim seen through
 the depth noise (no segmentation)."""
@@ -68,6 +71,7 @@ class AVSIEnv(gym.Env):
         vessel_angle_deg: float = 0.0,
         perception: str = "unet",
         randomize: bool = False,
+        grid_fraction: float = 0.0,
         noise: bool = True,
         render_mode: str | None = None,
         width: int | None = None,
@@ -94,6 +98,9 @@ class AVSIEnv(gym.Env):
         self._pipeline = None if perception == "oracle" else _rim_pipeline(perception)
         self.perception_info: dict[str, Any] = {}
         self.randomize = bool(randomize)
+        if not 0.0 <= float(grid_fraction) <= 1.0:
+            raise ValueError(f"grid_fraction must lie in [0, 1], got {grid_fraction!r}")
+        self.grid_fraction = float(grid_fraction)
         self.render_mode = render_mode
         self.control_dt = float(control_dt)
         self.frame_skip = int(round(self.control_dt / self.base_scene.timestep))
@@ -121,8 +128,12 @@ class AVSIEnv(gym.Env):
             young=vessel.young * rng.uniform(0.8, 1.25),
             friction=vessel.friction * rng.uniform(0.8, 1.2),
         )
-        shunt = replace(spec.shunt, outer_diameter=rng.uniform(8.0, 14.0) * MM)
-        return replace(spec, vessel=vessel, shunt=shunt, vessel_angle=rng.uniform(0.0, 30.0) * DEG)
+        od_mm, angle_deg = rng.uniform(8.0, 14.0), rng.uniform(0.0, 30.0)
+        # Draw nothing more at grid_fraction 0, so those episodes stay what they were.
+        if self.grid_fraction > 0.0 and rng.uniform() < self.grid_fraction:
+            od_mm, angle_deg = rng.choice(RANDOMIZE_GRID_OD_MM), rng.choice(RANDOMIZE_GRID_ANGLE_DEG)
+        shunt = replace(spec.shunt, outer_diameter=float(od_mm) * MM)
+        return replace(spec, vessel=vessel, shunt=shunt, vessel_angle=float(angle_deg) * DEG)
 
     def _sample_errors(self, rng: np.random.Generator) -> dict[str, Any]:
         n = self.noise
