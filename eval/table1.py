@@ -54,6 +54,27 @@ def wilson_interval(successes: int, attempts: int, z: float = Z95) -> tuple[floa
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def paired_outcomes(reference: dict[str, Any], other: dict[str, Any]) -> tuple[int, int] | None:
+    """Trials ``other`` won and lost against ``reference`` on the same seeds; None when
+    the two rows ran different seeds (no pairing)."""
+    if reference["seeds"] != other["seeds"]:
+        return None
+    pairs = list(zip(reference["outcomes"], other["outcomes"], strict=True))
+    gained = sum(1 for ref, new in pairs if ref != "ok" and new == "ok")
+    lost = sum(1 for ref, new in pairs if ref == "ok" and new != "ok")
+    return gained, lost
+
+
+def mcnemar_p(gained: int, lost: int) -> float:
+    """Two-sided exact McNemar test: how likely a split of the discordant trials at least
+    this uneven is if both policies succeed equally often (binomial, p = 1/2)."""
+    n = gained + lost
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, k) for k in range(min(gained, lost) + 1)) / 2**n
+    return min(1.0, 2.0 * tail)
+
+
 def _mean(values: Sequence[float]) -> float | None:
     """Mean, or None for no (finite) values; None keeps the JSON free of NaN."""
     finite = [v for v in values if math.isfinite(v)]
@@ -207,6 +228,8 @@ def _comparison_table(rows: list[dict[str, Any]], policies: list[str]) -> str:
     header += [f"{p} % (95% CI)" for p in policies] + ["paper %"]
     header += [f"{p} time (s)" for p in policies] + ["paper time (s)"]
     header += [f"{p} D/S" for p in policies] + ["paper D/S"]
+    reference, others = policies[0], policies[1:]
+    header += [f"{p} vs {reference}: gained/lost (McNemar p)" for p in others]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for key in keys:
         present = [by_policy[p].get(key) for p in policies]
@@ -216,8 +239,17 @@ def _comparison_table(rows: list[dict[str, Any]], policies: list[str]) -> str:
         cells += [_sim_pct(r) if r else "–" for r in present] + [_pct(paper.get("success_rate"))]
         cells += [_secs(r["avg_trial_time_s"]) if r else "–" for r in present] + [_secs(paper.get("avg_trial_time_s"))]
         cells += [_failures(r) if r else "–" for r in present] + [_paper_failures(paper)]
+        cells += [_paired(present[0], r) for r in present[1:]]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _paired(reference: dict[str, Any] | None, other: dict[str, Any] | None) -> str:
+    pairing = paired_outcomes(reference, other) if reference and other else None
+    if pairing is None:
+        return "–"
+    gained, lost = pairing
+    return f"{gained}/{lost} ({mcnemar_p(gained, lost):.2g})"
 
 
 _SHORT_LABELS = {"no_dilation": "no dil.", "dilation_only": "dil. only", "dilation_screw": "dil.+screw"}

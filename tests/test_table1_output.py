@@ -285,8 +285,30 @@ def test_two_policies_run_on_the_same_seeds_side_by_side(
         ("scripted", 8), ("scripted", 14), ("better.zip", 8), ("better.zip", 14)]  # fmt: skip
     # Same seeds for both policies, so cells compare trial by trial.
     assert data["rows"][1]["seeds"] == data["rows"][3]["seeds"]
+    gained = 4 - scripted_14["successes"]
+    assert f"| {gained}/0 ({table1.mcnemar_p(gained, 0):.2g}) |" in table
+    assert "| better.zip vs scripted: gained/lost (McNemar p) |" in table
     assert (out / "table1.csv").read_text().splitlines()[0].startswith("policy,cell,")
     assert (out / "table1.png").stat().st_size > 0
+
+
+def test_paired_outcomes_count_trials_won_and_lost_on_the_same_seeds() -> None:
+    cell = Cell("dilation_screw", 0, 14)
+    modes_a = [None, None, "D", "S", None]
+    modes_b = [None, "S", None, None, None]
+    a = summarize(cell, [result(cell, i, m) for i, m in enumerate(modes_a)])
+    b = summarize(cell, [result(cell, i, m) for i, m in enumerate(modes_b)])
+    assert table1.paired_outcomes(a, b) == (2, 1)
+    assert table1.paired_outcomes(b, a) == (1, 2)
+    shifted = summarize(cell, [result(cell, i + 1, m) for i, m in enumerate(modes_b)])
+    assert table1.paired_outcomes(a, shifted) is None
+
+
+@pytest.mark.parametrize(("gained", "lost", "p"), [(0, 0, 1.0), (5, 0, 0.0625), (10, 1, 0.01171875), (7, 8, 1.0), (23, 6, 0.0023157)])
+def test_mcnemar_exact_p_values(gained: int, lost: int, p: float) -> None:
+    # Two-sided exact binomial test on the discordant pairs (as scipy.stats.binomtest gives).
+    assert table1.mcnemar_p(gained, lost) == pytest.approx(p, abs=1e-4)
+    assert table1.mcnemar_p(lost, gained) == table1.mcnemar_p(gained, lost)
 
 
 def test_missing_policy_file_fails_before_any_trial(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
