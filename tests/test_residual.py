@@ -5,6 +5,10 @@ and trained models interchangeable with the scripted policy in ``avsi-eval``."""
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -241,6 +245,39 @@ def test_tiny_training_run_completes_saves_resumes_and_loads(tmp_path):
     env = gym.make("AVSI/Dilation-v0", **ORACLE)
     info, steps = run_episode(env, load_policy(run / "best_model.zip", env), seed=SEED)
     assert steps > 0 and info["failure_mode"] in (None, "D", "S")
+
+
+@pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_stopped_training_run_saves_everything_for_resume(tmp_path, stop):
+    """`timeout` or a scheduler (SIGTERM) and Ctrl-C (SIGINT) lose no step of a real run."""
+    from stable_baselines3 import SAC
+
+    run = tmp_path / "run"
+    hyperparams = tiny_hyperparams(tmp_path / "tiny.yml")
+    cmd = [sys.executable, "-m", "train.cli", "residual", "--env", "AVSI/DilationResidual-v0", "--n-envs", "1",
+           "--timesteps", "100000", "--hyperparams", str(hyperparams), "--out", str(run), "--no-progress"]  # fmt: skip
+    # A new session, so the child's signal dispositions are Python's defaults (not a shell's).
+    proc = subprocess.Popen(cmd, cwd=Path(__file__).parents[1], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True)  # fmt: skip
+    try:
+        checkpoint = run / "checkpoints" / "model_100_steps.zip"
+        deadline = time.monotonic() + 300
+        while not checkpoint.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert checkpoint.exists(), proc.communicate(timeout=60)[0] if proc.poll() is not None else "no checkpoint in 300 s"
+        proc.send_signal(stop)
+        output, _ = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, output
+    assert "interrupted: saving the model and replay buffer" in output
+    model = SAC.load(run / "model.zip")
+    model.load_replay_buffer(run / "replay_buffer.pkl")
+    assert 100 <= model.num_timesteps < 100000
+    # SB3 counts a step before its callbacks and stores it after them, so a stop that lands in
+    # a callback (the checkpoint or the evaluation) drops that one transition per env.
+    assert model.num_timesteps - 1 <= model.replay_buffer.size() <= model.num_timesteps
+    assert json.loads((run / "config.json").read_text())["timesteps"] == 100000
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ What a run does, in order (one function each, below):
    held-out seeds ``EVAL_SEED_BASE + i`` (never a training seed): both success rates go to
    TensorBoard, ``evaluations.json`` and ``learning_curve.png``; ``best_model.zip`` (with
    ``best_model.json``, what ``avsi-eval table1 --policy`` reads) on the best residual;
-6. at the end, and on Ctrl-C: ``model.zip`` + ``replay_buffer.pkl`` for ``--resume``.
+6. at the end, and on Ctrl-C or SIGTERM: ``model.zip`` + ``replay_buffer.pkl`` for ``--resume``.
 
 ``--timesteps`` is the run's total (warm-up included); ``--resume`` trains what is left,
 with training seeds moved on by ``n_envs`` per resume (new episodes, same held-out seeds).
@@ -61,6 +61,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 HYPERPARAMS_DIR = Path(__file__).with_name("hyperparams")
 ALGOS = ("sac", "td3", "ppo")
 OFF_POLICY = ("sac", "td3")
+# Ctrl-C, and SIGTERM (``timeout``, a scheduler's pre-emption): the trainer saves, then stops.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 EVAL_SEED_BASE = 10_000_000
 """Held-out evaluation seeds are ``EVAL_SEED_BASE + i``; training seeds stay below it."""
 AVSI_SECTION = "avsi-train"
@@ -139,11 +141,16 @@ def action_noise(kind: str, std: float, n_actions: int):
 # --------------------------------------------------------------------------- envs
 
 
+def _ignore_stop_signals() -> None:
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
+
+
 def make_env(env_id: str, **env_kwargs: Any) -> gym.Env:
     """One env; module-level so ``SubprocVecEnv`` workers can build it after importing us."""
     if multiprocessing.parent_process() is not None:
         # A worker: Ctrl-C is for the trainer, which saves and then closes us.
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        _ignore_stop_signals()
     import avsi_gym  # noqa: F401  (registers the ids in a fresh interpreter)
 
     return gym.make(env_id, **env_kwargs)
@@ -270,7 +277,7 @@ def evaluate_episode(env_id: str, env_kwargs: dict[str, Any], model_path: str | 
 
 def _init_eval_worker() -> None:
     """One thread per evaluation worker; Ctrl-C goes to the trainer."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _ignore_stop_signals()
     import torch
 
     torch.set_num_threads(1)
@@ -344,7 +351,7 @@ def save_latest(model, run: Run, algo: str) -> None:
     Ctrl-C (or a ``timeout`` forwarding one) while saving must not leave an empty model
     in place of the last good one.
     """
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in STOP_SIGNALS}
     try:
         tmp_model = run.model.with_name(run.model.stem + ".tmp.zip")
         model.save(tmp_model)
@@ -356,7 +363,13 @@ def save_latest(model, run: Run, algo: str) -> None:
             written.replace(run.replay_buffer)
         tmp_model.replace(run.model)
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _stop_on_sigterm(signum: int, frame: Any) -> None:
+    """SIGTERM (``timeout``, a batch scheduler's pre-emption) ends a run as Ctrl-C does."""
+    raise KeyboardInterrupt
 
 
 def write_json(path: Path, data: Any) -> None:
@@ -656,6 +669,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logger = configure(str(run.tb), ["tensorboard", "csv"])
     evaluator = Evaluator(config["env_id"], config["env_kwargs"], config["algo"], eval_seeds(hp.avsi["eval_episodes"]), n_envs)
     model = history = None
+    previous_sigterm = signal.signal(signal.SIGTERM, _stop_on_sigterm)
     try:
         model = start_model(args, run, config, hp, env, logger, print)
         history = start_history(run, config, evaluator, print)
@@ -675,6 +689,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         evaluator.close()
         env.close()
         logger.close()
+        signal.signal(signal.SIGTERM, previous_sigterm)
 
 
 if __name__ == "__main__":
