@@ -343,6 +343,15 @@ def test_hyperparameter_files_build_models_for_every_residual_id(algo):
         train_residual.create_model(algo, env, hp, seed=0)
 
 
+@pytest.mark.parametrize("path", sorted((train_residual.HYPERPARAMS_DIR / "experiments").glob("*.yml")), ids=lambda p: p.stem)
+def test_recorded_experiment_hyperparameters_build_their_env_and_model(path):
+    hp = train_residual.load_hyperparams("sac", "AVSI/InsertionResidual-v0", path)
+    env = gym.make("AVSI/InsertionResidual-v0", **hp.env_kwargs)
+    assert env.unwrapped.grid_fraction == hp.env_kwargs.get("grid_fraction", 0.0)
+    hp.algo_kwargs["buffer_size"] = 100
+    train_residual.create_model("sac", env, hp, seed=0)
+
+
 def test_the_shipped_residual_loads_with_its_training_metadata():
     env = gym.make("AVSI/ShuntInsertion-v0", **ORACLE)
     policy = load_policy("residual", env)
