@@ -280,6 +280,23 @@ def test_a_stopped_training_run_saves_everything_for_resume(tmp_path, stop):
     assert json.loads((run / "config.json").read_text())["timesteps"] == 100000
 
 
+def test_training_envs_close_after_an_interrupt_inside_step_wait():
+    """Ctrl-C between two workers' replies in SubprocVecEnv.step_wait must not hang the exit."""
+    import threading
+
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    env = SubprocVecEnv([lambda: gym.make("Pendulum-v1")] * 2)
+    env.reset()
+    env.step_async(np.zeros((2, 1), dtype=np.float32))
+    env.remotes[0].recv()  # step_wait got this far when the KeyboardInterrupt arrived
+    closer = threading.Thread(target=train_residual.close_vec, args=(env, True), daemon=True)
+    closer.start()
+    closer.join(timeout=60)
+    assert not closer.is_alive(), "closing the training envs hung"
+    assert env.closed and not any(p.is_alive() for p in env.processes)
+
+
 @pytest.fixture(scope="module")
 def zero_model(tmp_path_factory) -> Path:
     """A fresh (zero-output) SAC model of the Dilation residual, saved as avsi-train does."""
