@@ -290,7 +290,7 @@ def test_training_envs_close_after_an_interrupt_inside_step_wait():
     env.reset()
     env.step_async(np.zeros((2, 1), dtype=np.float32))
     env.remotes[0].recv()  # step_wait got this far when the KeyboardInterrupt arrived
-    closer = threading.Thread(target=train_residual.close_vec, args=(env, True), daemon=True)
+    closer = threading.Thread(target=train_residual.close_vec, args=(env,), daemon=True)
     closer.start()
     closer.join(timeout=60)
     assert not closer.is_alive(), "closing the training envs hung"

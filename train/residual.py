@@ -168,9 +168,9 @@ def make_vec(env_id: str, n_envs: int, seed: int, env_kwargs: dict[str, Any]):
                         env_kwargs={"env_id": env_id, **env_kwargs})  # fmt: skip
 
 
-def close_vec(env, interrupted: bool) -> None:
+def close_vec(env) -> None:
     """Close the training envs, also after a Ctrl-C that landed inside ``step_wait``."""
-    if interrupted and getattr(env, "waiting", False):
+    if getattr(env, "waiting", False):
         # SubprocVecEnv.step_wait may have read some workers' results before the interrupt;
         # close() would wait for those again and hang. The workers still take "close".
         env.waiting = False
@@ -678,7 +678,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     logger = configure(str(run.tb), ["tensorboard", "csv"])
     evaluator = Evaluator(config["env_id"], config["env_kwargs"], config["algo"], eval_seeds(hp.avsi["eval_episodes"]), n_envs)
     model = history = None
-    interrupted = False
     previous_sigterm = signal.signal(signal.SIGTERM, _stop_on_sigterm)
     try:
         model = start_model(args, run, config, hp, env, logger, print)
@@ -686,7 +685,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         train(model, run, config, hp, evaluator, history, progress=not args.no_progress)
         return 0
     except KeyboardInterrupt:
-        interrupted = True
         print("\ninterrupted: saving the model and replay buffer for --resume", file=sys.stderr)
         return 130
     finally:
@@ -698,7 +696,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if history["evaluations"]:
                 plot_learning_curve(history, run.curve)
         evaluator.close()
-        close_vec(env, interrupted)
+        close_vec(env)
         logger.close()
         signal.signal(signal.SIGTERM, previous_sigterm)
 

@@ -38,12 +38,12 @@ from avsi_gym.sim import AVSISim, SimUnstable
 ARMS = ("psm1", "psm2")
 CAMERA = "paper_cam"
 PERCEPTION_MODES = ("unet", "unet-gray", "oracle")
-# The paper's Table I conditions: with `grid_fraction`, randomised episodes on its hard edges.
-RANDOMIZE_GRID_OD_MM = (8.0, 14.0)
-RANDOMIZE_GRID_ANGLE_DEG = (0.0, 15.0, 30.0)
 """``unet``: the paper's pipeline on the rendered RGBD frame with the shipped RGB
 weights; ``unet-gray``: the grayscale twin; ``oracle``: the true rim seen through
 the depth noise (no segmentation)."""
+# The paper's Table I conditions: with `grid_fraction`, randomised episodes on its hard edges.
+RANDOMIZE_GRID_OD_MM = (8.0, 14.0)
+RANDOMIZE_GRID_ANGLE_DEG = (0.0, 15.0, 30.0)
 RGB_SENSOR_SIGMA = 2.0
 """Camera sensor noise on perception images, 8-bit levels."""
 DILATION_SUCCESS_FRACTION = 0.5
