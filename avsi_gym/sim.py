@@ -311,6 +311,15 @@ class AVSISim:
     def shunt_held(self) -> bool:
         return bool(self.data.eq_active[self.shunt_weld])
 
+    def grip_forces(self) -> tuple[float, float]:
+        """Force magnitude, N, on PSM1's grasp of the rim and on PSM2's grip of the shunt
+        (0 where the arm holds nothing): what each arm's wrench estimate (CRTK
+        ``measured_cf``) reads of its load. PSM1's is the one its slip test compares
+        with the jaw's holding force."""
+        psm1 = self.equality_force(self.grasp_eq[self.events.psm1_grasp_vertex]) if self.psm1_holding else 0.0
+        psm2 = self.equality_force(self.shunt_weld) if self.shunt_held else 0.0
+        return psm1, psm2
+
     def capture_candidate(self) -> tuple[int | None, float]:
         """The rim vertex the closing PSM1 jaw would clamp and the rim height
         between its fingers, or (None, 0) if it closes on air.

@@ -34,7 +34,7 @@ import numpy as np
 
 from avsi_gym.envs.observation import OBS_DIM, ObsView
 from avsi_gym.motion import ARM_ACTION_DIM
-from policies.residual import compose, default_alpha, residual_alpha, residual_observation
+from policies.residual import N_FORCES, compose, default_alpha, expand_residual, residual_alpha, residual_observation
 from policies.scripted import ScriptedConfig, ScriptedPolicy
 
 SHIPPED_MODELS: dict[str, Path] = {
@@ -161,8 +161,10 @@ class ResidualModelPolicy:
     ) -> None:
         self.model, self.source = model, Path(source)
         n_env = int(np.prod(env.action_space.shape))
-        n_model = _check_spaces(model, n_env, self.source)
         residual = meta.get("residual", meta)  # best_model.json nests it; config.json too
+        self.observe_forces = bool(residual.get("observe_forces", False))
+        action_dims = residual.get("action_dims")
+        n_model = _check_spaces(model, n_env, self.source, self.observe_forces, action_dims, residual.get("task"))
         self.task = residual.get("task") or ("dilation" if n_model == ARM_ACTION_DIM else "insertion")
         if "alpha" not in residual:
             warnings.warn(f"{self.source}: no metadata beside it; assuming the default alpha and task {self.task!r}",
@@ -172,6 +174,8 @@ class ResidualModelPolicy:
         alpha = residual.get("alpha", default_alpha(self.task))
         self.alpha = residual_alpha(alpha, n_model // ARM_ACTION_DIM)
         self.dims = slice(0, n_model)  # a 7-wide (dilation) residual drives PSM1, the first arm
+        self.action_dims = np.arange(n_model) if action_dims is None else np.asarray(action_dims, dtype=int)
+        self.sim = _force_sensor(env, self.source) if self.observe_forces else None
         trained = residual.get("scripted_config") or {}
         # The table's ablation (config) decides dilate/screw; the rest of the tuning is the training's.
         base_config = replace(ScriptedConfig(**trained), dilate=config.dilate, screw=config.screw) if config else ScriptedConfig(**trained)
@@ -183,8 +187,14 @@ class ResidualModelPolicy:
         batch = obs[None] if single else obs
         base, _ = self.scripted.predict(batch, episode_start=episode_start, deterministic=True)
         base = np.clip(base, -1.0, 1.0).astype(np.float32)
-        res_obs = residual_observation(batch, base[:, self.dims])
+        forces = None
+        if self.sim is not None:
+            if len(batch) != 1:
+                raise ValueError(f"{self.source}: a force-observing residual drives one env, got a batch of {len(batch)}")
+            forces = np.array([self.sim.grip_forces()])
+        res_obs = residual_observation(batch, base[:, self.dims], forces)
         residual, _ = self.model.predict(res_obs, deterministic=deterministic)
+        residual = expand_residual(residual, self.action_dims, self.alpha.size)
         active = np.array([ObsView(o).stage_name in TASK_STAGES[self.task] for o in batch])
         total = base.copy()
         total[:, self.dims] = np.where(active[:, None], compose(base[:, self.dims], residual, self.alpha), base[:, self.dims])
@@ -194,22 +204,46 @@ class ResidualModelPolicy:
         self.scripted.reset()
 
 
-def _check_spaces(model, n_env: int, source: Path) -> int:
-    """The model's action size, after checking that it fits a residual on this env."""
+def _check_spaces(model, n_env: int, source: Path, observe_forces: bool = False,
+                  action_dims: list[int] | None = None, task: str | None = None) -> int:  # fmt: skip
+    """The size of the base action the model corrects (7 per arm), after checking
+    that it fits a residual on this env. ``action_dims``: a compact residual's
+    dimensions (its metadata), None for a residual of whole arms."""
     act, obs = model.action_space, model.observation_space
-    if not isinstance(act, gym.spaces.Box) or len(act.shape) != 1 or act.shape[0] % ARM_ACTION_DIM:
-        raise PolicyLoadError(f"{source}: action space {act} is not a residual of whole arms ({ARM_ACTION_DIM} per arm)")
-    n_model = act.shape[0]
+    if not isinstance(act, gym.spaces.Box) or len(act.shape) != 1:
+        raise PolicyLoadError(f"{source}: action space {act} is not a flat Box residual")
+    if action_dims is None:
+        if act.shape[0] % ARM_ACTION_DIM:
+            raise PolicyLoadError(f"{source}: action space {act} is not a residual of whole arms ({ARM_ACTION_DIM} per arm)")
+        n_model = act.shape[0]
+    else:
+        n_model = ARM_ACTION_DIM if task == "dilation" else 2 * ARM_ACTION_DIM
+        if act.shape != (len(action_dims),) or not all(0 <= d < n_model for d in action_dims):
+            raise PolicyLoadError(f"{source}: action space {act} does not fit its metadata's action_dims {action_dims}")
     if n_model > n_env:
         raise PolicyLoadError(f"{source}: a residual for {n_model} action dimensions cannot drive this env's {n_env}")
-    expected = (OBS_DIM + n_model,)
+    n_forces = N_FORCES if observe_forces else 0
+    expected = (OBS_DIM + n_model + n_forces,)
     if obs.shape != expected:
+        forces = f" plus the {n_forces} grip forces" if n_forces else ""
         raise PolicyLoadError(
             f"{source}: observation space shape {obs.shape} does not match the residual observation {expected} "
-            f"(the {OBS_DIM}-element AVSI observation plus the {n_model}-element scripted action); "
-            "was it trained on a residual env (AVSI/...Residual-v0)?"
+            f"(the {OBS_DIM}-element AVSI observation plus the {n_model}-element scripted action{forces}); "
+            "was it trained on a residual env (AVSI/...Residual-v0) with this metadata?"
         )
     return n_model
+
+
+def _force_sensor(env: gym.Env, source: Path):
+    """What a force-observing residual reads its grip forces from: anything with
+    ``grip_forces() -> (psm1_N, psm2_N)`` as ``env.unwrapped.sim`` (the simulator)."""
+    sim = getattr(env.unwrapped, "sim", None)
+    if not callable(getattr(sim, "grip_forces", None)):
+        raise PolicyLoadError(
+            f"{source}: the model observes grip forces, and {type(env.unwrapped).__name__} provides none "
+            "(it needs env.unwrapped.sim.grip_forces())"
+        )
+    return sim
 
 
 __all__ = ["PolicyLoadError", "ResidualModelPolicy", "SHIPPED_MODELS", "detect_algo", "load_policy", "read_metadata"]

@@ -50,6 +50,14 @@ RELATIVE_FIELDS = ("grasp_point", "fixed_point_1", "fixed_point_2", "psm1_positi
 
 LENGTH_FIELDS = ("rim_centre", "rim_radius", "shunt_od", *RELATIVE_FIELDS)
 
+FORCE_SCALE = 10.0
+"""Grip forces in the residual observation (``observe_forces``) are in units of 10 N:
+PSM1's jaw holds the rim up to 7 N (``ArmSpec.grip_force``)."""
+N_FORCES = 2
+"""Forces a force-observing residual sees: PSM1's on the rim, PSM2's on the shunt."""
+FORCE_BOUND = 5.0
+"""Upper bound of a scaled force in the observation space (50 N)."""
+
 RESIDUAL_BASES: dict[str, str] = {
     "AVSI/DilationResidual-v0": "AVSI/Dilation-v0",
     "AVSI/InsertionResidual-v0": "AVSI/Insertion-v0",
@@ -86,10 +94,12 @@ def default_alpha(task: str) -> tuple[float, ...] | None:
     return INSERTION_ALPHA if task == "insertion" else None
 
 
-def residual_observation(obs: np.ndarray, base_action: np.ndarray) -> np.ndarray:
+def residual_observation(obs: np.ndarray, base_action: np.ndarray, forces: np.ndarray | None = None) -> np.ndarray:
     """What the residual agent sees: the AVSI observation with its points taken
     relative to the fitted rim centre and its lengths in centimetres, followed by
-    the scripted action. Works on one observation or a batch (rows)."""
+    the scripted action and, when given, the grip forces (N, see
+    :meth:`avsi_gym.sim.AVSISim.grip_forces`) over :data:`FORCE_SCALE`. Works on one
+    observation or a batch (rows)."""
     o = np.array(obs, dtype=np.float64, ndmin=2)
     a0, a1 = OBS_LAYOUT["rim_centre"]
     centre = o[:, a0:a1].copy()
@@ -99,13 +109,16 @@ def residual_observation(obs: np.ndarray, base_action: np.ndarray) -> np.ndarray
     for name in LENGTH_FIELDS:
         b0, b1 = OBS_LAYOUT[name]
         o[:, b0:b1] /= FEATURE_SCALE
-    base = np.array(base_action, dtype=np.float64, ndmin=2)
-    out = np.concatenate([o, base], axis=1)
+    parts = [o, np.array(base_action, dtype=np.float64, ndmin=2)]
+    if forces is not None:
+        parts.append(np.array(forces, dtype=np.float64, ndmin=2) / FORCE_SCALE)
+    out = np.concatenate(parts, axis=1)
     return out[0] if np.ndim(obs) == 1 else out
 
 
-def residual_observation_space(n_action: int) -> spaces.Box:
-    """Bounds of :func:`residual_observation` for an ``n_action``-wide residual."""
+def residual_observation_space(n_action: int, observe_forces: bool = False) -> spaces.Box:
+    """Bounds of :func:`residual_observation` for an ``n_action``-wide base action,
+    with the grip forces or without."""
     low, high = observation_bounds()
     for name in RELATIVE_FIELDS:  # a difference of two bounded points
         b0, b1 = OBS_LAYOUT[name]
@@ -115,7 +128,26 @@ def residual_observation_space(n_action: int) -> spaces.Box:
         low[b0:b1] /= FEATURE_SCALE
         high[b0:b1] /= FEATURE_SCALE
     assert low.shape == (OBS_DIM,)
-    return spaces.Box(np.concatenate([low, -np.ones(n_action)]), np.concatenate([high, np.ones(n_action)]), dtype=np.float64)
+    n_forces = N_FORCES if observe_forces else 0
+    low = np.concatenate([low, -np.ones(n_action), np.zeros(n_forces)])
+    high = np.concatenate([high, np.ones(n_action), np.full(n_forces, FORCE_BOUND)])
+    return spaces.Box(low, high, dtype=np.float64)
+
+
+def active_dims(alpha: np.ndarray) -> np.ndarray:
+    """The action dimensions a compact residual drives: those with ``alpha > 0``."""
+    dims = np.flatnonzero(np.asarray(alpha) > 0)
+    if dims.size == 0:
+        raise ValueError("compact_action needs at least one dimension with alpha > 0")
+    return dims
+
+
+def expand_residual(residual: np.ndarray, dims: np.ndarray, n_action: int) -> np.ndarray:
+    """A compact residual (the ``dims`` entries, on the last axis) as a full ``n_action``-wide one, 0 elsewhere."""
+    r = np.asarray(residual, dtype=np.float32)
+    full = np.zeros((*r.shape[:-1], n_action), dtype=np.float32)
+    full[..., dims] = r
+    return full
 
 
 def compose(base: np.ndarray, residual: np.ndarray, alpha: np.ndarray) -> np.ndarray:
@@ -135,7 +167,9 @@ class ResidualWrapper(gym.Wrapper):
 
     ## Action space
     `Box(-1, 1, (n,), float32)`, the residual `r`, with `n` the base env's action
-    size (7 for Dilation, 14 otherwise). The base env receives
+    size (7 for Dilation, 14 otherwise); with `compact_action=True`, only the `m`
+    dimensions whose `alpha` is above 0 (`Box(-1, 1, (m,))`, in index order; the
+    others get a residual of 0). The base env receives
     `clip(a_base + alpha * clip(r, -1, 1), -1, 1)`, dimension by dimension, in the
     base env's action units:
     {_docs.ARM_ACTION_TABLE}
@@ -148,12 +182,14 @@ class ResidualWrapper(gym.Wrapper):
     `Box(low, high, (38 + n,), float64)`: the base env's observation, its points
     relative to the fitted rim centre and its lengths in centimetres
     (`residual_observation`), followed by the scripted action the residual will
-    be added to.
+    be added to; with `observe_forces=True`, `(40 + n,)`: the two grip forces follow.
 
     | index     | observation                          | unit | source |
     |-----------|--------------------------------------|------|--------|
     | 0-37      | the base env's observation (below), with `grasp_point`, `fixed_point_*`, `psm*_position` minus `rim_centre` | cm (lengths) | the base env |
-    | 38-(37+n) | scripted action `a_base` for this observation | [-1, 1] | `ScriptedPolicy.predict`, clipped to [-1, 1] |
+    | 38-(37+n) | scripted action `a_base` for this observation (all `n` dimensions) | [-1, 1] | `ScriptedPolicy.predict`, clipped to [-1, 1] |
+    | 38+n      | `observe_forces` only: force on PSM1's grasp of the rim (0 when not holding; it slips above 7 N) | 10 N | `AVSISim.grip_forces`; a dVRK's `measured_cf` |
+    | 39+n      | `observe_forces` only: force on PSM2's grip of the shunt (0 once released) | 10 N | as above |
 
     The base observation (in metres there):
     {_docs.OBSERVATION_TABLE}
@@ -187,9 +223,13 @@ class ResidualWrapper(gym.Wrapper):
     | `scripted_config` | None     | `ScriptedConfig` of the baseline (default: dilation + screw) |
     | `reward`          | `"shaped"` | `"shaped"` or `"sparse"` |
     | `reward_weights`  | None     | `RewardWeights` (or a dict of its fields) for the shaped reward |
+    | `observe_forces`  | False    | append the two grip forces to the observation |
+    | `compact_action`  | False    | act only on the dimensions with `alpha > 0` |
 
     ## Version history
     * v0: initial release (relative, centimetre observation; slip penalty; PSM1 scripted in insertion).
+      `observe_forces` and `compact_action` added later, off by default (the
+      default observation and action are unchanged).
     """
 
     def __init__(
@@ -199,6 +239,8 @@ class ResidualWrapper(gym.Wrapper):
         scripted_config: ScriptedConfig | None = None,
         reward: str = "shaped",
         reward_weights: RewardWeights | dict | None = None,
+        observe_forces: bool = False,
+        compact_action: bool = False,
     ) -> None:
         super().__init__(env)
         if reward not in REWARD_MODES:
@@ -212,15 +254,18 @@ class ResidualWrapper(gym.Wrapper):
             reward_weights = RewardWeights(**reward_weights)
         self.reward_weights = reward_weights or RewardWeights()
         self.shaped = ShapedReward(self.reward_weights)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(self.n_action,), dtype=np.float32)
-        self.observation_space = residual_observation_space(self.n_action)
+        self.observe_forces = bool(observe_forces)
+        self.action_dims = active_dims(self.alpha) if compact_action else np.arange(self.n_action)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(self.action_dims.size,), dtype=np.float32)
+        self.observation_space = residual_observation_space(self.n_action, self.observe_forces)
         self._base_action = np.zeros(self.n_action, dtype=np.float32)
 
     def _observe(self, obs: np.ndarray, starting: bool) -> np.ndarray:
         """Ask the controller for this observation's action (once: it is stateful)."""
         action, _ = self.scripted.predict(obs, episode_start=[starting], deterministic=True)
         self._base_action = np.clip(action, -1.0, 1.0).astype(np.float32)
-        return residual_observation(obs, self._base_action)
+        forces = np.array(self.env.unwrapped.sim.grip_forces()) if self.observe_forces else None
+        return residual_observation(obs, self._base_action, forces)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
@@ -236,7 +281,7 @@ class ResidualWrapper(gym.Wrapper):
         if not np.isfinite(res).all():
             raise ValueError(f"residual action contains NaN or infinite values at {np.flatnonzero(~np.isfinite(res)).tolist()}")
         base = self._base_action
-        total = compose(base, res, self.alpha)
+        total = compose(base, expand_residual(res, self.action_dims, self.n_action), self.alpha)
         obs, sparse, terminated, truncated, info = self.env.step(total)
         terms = self.shaped.step(self.env.unwrapped, info, terminated).as_dict()
         reward = terms["total"] if self.reward_mode == "shaped" else float(sparse)
@@ -258,6 +303,8 @@ class ResidualWrapper(gym.Wrapper):
             "reward_weights": asdict(self.reward_weights),
             "scripted_config": asdict(self.scripted.config),
             "task": self.env.unwrapped.task,
+            "observe_forces": self.observe_forces,
+            "action_dims": self.action_dims.tolist(),
         }
 
 
@@ -267,6 +314,8 @@ def make_residual_env(
     scripted_config: ScriptedConfig | dict | None = None,
     reward: str = "shaped",
     reward_weights: RewardWeights | dict | None = None,
+    observe_forces: bool = False,
+    compact_action: bool = False,
     **env_kwargs: Any,
 ) -> ResidualWrapper:
     """Entry point of the registered residual ids: ``gym.make(base_id, **env_kwargs)`` wrapped.
@@ -278,7 +327,7 @@ def make_residual_env(
         scripted_config = ScriptedConfig(**scripted_config)
     # The outer gym.make checks the wrapper; checking the base env too would only repeat it.
     env = gym.make(base_id, disable_env_checker=True, **env_kwargs)
-    return ResidualWrapper(env, alpha, scripted_config, reward, reward_weights)
+    return ResidualWrapper(env, alpha, scripted_config, reward, reward_weights, observe_forces, compact_action)
 
 
 def zero_output_layer(model) -> None:
@@ -321,7 +370,9 @@ __all__ = [
     "residual_observation_space",
     "RESIDUAL_BASES",
     "ResidualWrapper",
+    "active_dims",
     "compose",
+    "expand_residual",
     "make_residual_env",
     "residual_alpha",
     "zero_output_layer",

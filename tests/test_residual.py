@@ -143,6 +143,43 @@ def test_alpha_per_dimension():
             residual_alpha(bad, 2)
 
 
+def test_force_observing_compact_residual_is_the_baseline_at_zero_and_sees_the_grip(baseline):
+    env = gym.make("AVSI/DilationResidual-v0", observe_forces=True, compact_action=True, **ORACLE)
+    dims = np.flatnonzero(np.asarray(ARM_ALPHA) > 0)  # PSM1's translation and rotation, not its jaw
+    assert env.action_space.shape == (dims.size,) and env.observation_space.shape == (OBS_DIM + 7 + 2,)
+    grips = []
+
+    def zero(obs):
+        sim = env.unwrapped.sim
+        np.testing.assert_array_equal(obs[-2:], np.array(sim.grip_forces()) / 10.0)
+        grips.append(obs[-2] * 10.0)
+        return np.zeros(dims.size, np.float32)
+
+    observations, infos, _ = residual_episode(env, SEED, zero)
+    b_obs, b_infos, b_actions = baseline
+    assert len(observations) == len(b_obs)
+    for bi, ri, action in zip(b_infos, infos, b_actions):
+        assert {k: ri[k] for k in bi} == bi
+        np.testing.assert_array_equal(ri["total_action"], action)
+    # Nothing is held at the start; the grasp carries the pull (it slips above the jaw's 7 N).
+    assert grips[0] == 0.0 and 0.5 < max(grips) < 7.0
+    assert env.get_wrapper_attr("residual_config")()["action_dims"] == dims.tolist()
+
+
+def test_compact_residual_drives_only_the_dimensions_with_alpha():
+    alpha = np.zeros(7, np.float32)
+    alpha[[0, 2]] = 0.5
+    env = gym.make("AVSI/DilationResidual-v0", alpha=alpha, compact_action=True, **ORACLE)
+    _, info = env.reset(seed=SEED)
+    base = info["base_action"]
+    _, _, _, _, info = env.step(np.array([1.0, -1.0], np.float32))
+    expected = base.copy()
+    expected[[0, 2]] += alpha[[0, 2]] * np.array([1.0, -1.0])
+    np.testing.assert_array_equal(info["total_action"], np.clip(expected, -1, 1))
+    with pytest.raises(ValueError, match="alpha > 0"):
+        gym.make("AVSI/DilationResidual-v0", alpha=0.0, compact_action=True, **ORACLE)
+
+
 def test_insertion_residual_leaves_the_rim_arm_scripted():
     env = gym.make("AVSI/InsertionResidual-v0", dilate=False, **ORACLE)
     assert env.get_wrapper_attr("alpha").tolist() == [0.0] * 7 + list(np.float32(ARM_ALPHA))
@@ -320,6 +357,32 @@ def test_loaded_model_and_scripted_policy_are_interchangeable_in_eval(zero_model
     obs, _ = env.reset(seed=SEED)
     actions, state = policy.predict(np.stack([obs, obs]), episode_start=np.array([True, True]))
     assert actions.shape == (2, 7) and state is None
+
+
+def test_force_observing_compact_model_loads_and_is_the_baseline_at_zero(tmp_path):
+    kwargs = {"observe_forces": True, "compact_action": True, **ORACLE}
+    residual = gym.make("AVSI/DilationResidual-v0", **kwargs)
+    hp = train_residual.load_hyperparams("sac", "AVSI/DilationResidual-v0")
+    hp.algo_kwargs.update(buffer_size=100, policy_kwargs="dict(net_arch=[16])")
+    path = tmp_path / "force.zip"
+    train_residual.create_model("sac", residual, hp, seed=0).save(path)
+    meta = {"algo": "sac", "residual": residual.get_wrapper_attr("residual_config")()}
+    path.with_suffix(".json").write_text(json.dumps(meta))
+    env = gym.make("AVSI/Dilation-v0", **ORACLE)
+    scripted = run_episode(env, make_policy("scripted", env, "dilation_screw"), seed=SEED)
+    assert run_episode(env, make_policy(str(path), env, "dilation_screw"), seed=SEED) == scripted
+    # Metadata that disagrees with the model's spaces is refused, naming the file.
+    # The hardware runner's context has no simulator to read forces from (a dVRK's measured_cf is not wired yet).
+    from avsi_gym.dvrk.runner import PolicyContext
+
+    with pytest.raises(PolicyLoadError, match=r"force\.zip.*observes grip forces"):
+        load_policy(path, PolicyContext.for_trial(0.008, 0.04, active_arms=("psm1",)))
+    path.with_suffix(".json").write_text(json.dumps({**meta, "residual": {**meta["residual"], "observe_forces": False}}))
+    with pytest.raises(PolicyLoadError, match=r"force\.zip.*observation space"):
+        load_policy(path, env)
+    path.with_suffix(".json").write_text(json.dumps({**meta, "residual": {**meta["residual"], "action_dims": [0, 1]}}))
+    with pytest.raises(PolicyLoadError, match=r"force\.zip.*action_dims"):
+        load_policy(path, env)
 
 
 def test_bad_model_files_give_clear_errors(tmp_path, zero_model):
