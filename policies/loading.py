@@ -175,7 +175,7 @@ class ResidualModelPolicy:
         self.alpha = residual_alpha(alpha, n_model // ARM_ACTION_DIM)
         self.dims = slice(0, n_model)  # a 7-wide (dilation) residual drives PSM1, the first arm
         self.action_dims = np.arange(n_model) if action_dims is None else np.asarray(action_dims, dtype=int)
-        self.sim = _force_sensor(env, self.source) if self.observe_forces else None
+        self.read_forces = _force_sensor(env, self.source) if self.observe_forces else None
         trained = residual.get("scripted_config") or {}
         # The table's ablation (config) decides dilate/screw; the rest of the tuning is the training's.
         base_config = replace(ScriptedConfig(**trained), dilate=config.dilate, screw=config.screw) if config else ScriptedConfig(**trained)
@@ -188,10 +188,10 @@ class ResidualModelPolicy:
         base, _ = self.scripted.predict(batch, episode_start=episode_start, deterministic=True)
         base = np.clip(base, -1.0, 1.0).astype(np.float32)
         forces = None
-        if self.sim is not None:
+        if self.read_forces is not None:
             if len(batch) != 1:
                 raise ValueError(f"{self.source}: a force-observing residual drives one env, got a batch of {len(batch)}")
-            forces = np.array([self.sim.grip_forces()])
+            forces = np.array([self.read_forces()])
         res_obs = residual_observation(batch, base[:, self.dims], forces)
         residual, _ = self.model.predict(res_obs, deterministic=deterministic)
         residual = expand_residual(residual, self.action_dims, self.alpha.size)
@@ -235,15 +235,15 @@ def _check_spaces(model, n_env: int, source: Path, observe_forces: bool = False,
 
 
 def _force_sensor(env: gym.Env, source: Path):
-    """What a force-observing residual reads its grip forces from: anything with
-    ``grip_forces() -> (psm1_N, psm2_N)`` as ``env.unwrapped.sim`` (the simulator)."""
-    sim = getattr(env.unwrapped, "sim", None)
-    if not callable(getattr(sim, "grip_forces", None)):
+    """Where a force-observing residual reads its grip forces: ``env.unwrapped.grip_forces()``
+    (``AVSIEnv.grip_forces``: the simulator's; ``(psm1_N, psm2_N)``)."""
+    read = getattr(env.unwrapped, "grip_forces", None)
+    if not callable(read):
         raise PolicyLoadError(
             f"{source}: the model observes grip forces, and {type(env.unwrapped).__name__} provides none "
-            "(it needs env.unwrapped.sim.grip_forces())"
+            "(it has no grip_forces())"
         )
-    return sim
+    return read
 
 
 __all__ = ["PolicyLoadError", "ResidualModelPolicy", "SHIPPED_MODELS", "detect_algo", "load_policy", "read_metadata"]

@@ -98,7 +98,7 @@ def residual_observation(obs: np.ndarray, base_action: np.ndarray, forces: np.nd
     """What the residual agent sees: the AVSI observation with its points taken
     relative to the fitted rim centre and its lengths in centimetres, followed by
     the scripted action and, when given, the grip forces (N, see
-    :meth:`avsi_gym.sim.AVSISim.grip_forces`) over :data:`FORCE_SCALE`. Works on one
+    :meth:`avsi_gym.envs.base.AVSIEnv.grip_forces`) over :data:`FORCE_SCALE`. Works on one
     observation or a batch (rows)."""
     o = np.array(obs, dtype=np.float64, ndmin=2)
     a0, a1 = OBS_LAYOUT["rim_centre"]
@@ -188,7 +188,7 @@ class ResidualWrapper(gym.Wrapper):
     |-----------|--------------------------------------|------|--------|
     | 0-37      | the base env's observation (below), with `grasp_point`, `fixed_point_*`, `psm*_position` minus `rim_centre` | cm (lengths) | the base env |
     | 38-(37+n) | scripted action `a_base` for this observation (all `n` dimensions) | [-1, 1] | `ScriptedPolicy.predict`, clipped to [-1, 1] |
-    | 38+n      | `observe_forces` only: force on PSM1's grasp of the rim (0 when not holding; it slips above 7 N) | 10 N | `AVSISim.grip_forces`; a dVRK's `measured_cf` |
+    | 38+n      | `observe_forces` only: force on PSM1's grasp of the rim (0 when not holding; it slips above 7 N) | 10 N | `AVSIEnv.grip_forces` |
     | 39+n      | `observe_forces` only: force on PSM2's grip of the shunt (0 once released) | 10 N | as above |
 
     The base observation (in metres there):
@@ -264,7 +264,7 @@ class ResidualWrapper(gym.Wrapper):
         """Ask the controller for this observation's action (once: it is stateful)."""
         action, _ = self.scripted.predict(obs, episode_start=[starting], deterministic=True)
         self._base_action = np.clip(action, -1.0, 1.0).astype(np.float32)
-        forces = np.array(self.env.unwrapped.sim.grip_forces()) if self.observe_forces else None
+        forces = np.array(self.env.unwrapped.grip_forces()) if self.observe_forces else None
         return residual_observation(obs, self._base_action, forces)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):

@@ -150,8 +150,7 @@ def test_force_observing_compact_residual_is_the_baseline_at_zero_and_sees_the_g
     grips = []
 
     def zero(obs):
-        sim = env.unwrapped.sim
-        np.testing.assert_array_equal(obs[-2:], np.array(sim.grip_forces()) / 10.0)
+        np.testing.assert_array_equal(obs[-2:], np.array(env.unwrapped.grip_forces()) / 10.0)
         grips.append(obs[-2] * 10.0)
         return np.zeros(dims.size, np.float32)
 

@@ -406,6 +406,11 @@ class AVSIEnv(gym.Env):
             "perception": dict(self.perception_info),
         }
 
+    def grip_forces(self) -> tuple[float, float]:
+        """Force, N, on PSM1's grasp of the rim and on PSM2's grip of the shunt (0 when
+        not holding), as the arms' wrench estimates read them (``AVSISim.grip_forces``)."""
+        return self.sim.grip_forces()
+
     def scene_config(self) -> dict[str, Any]:
         """The scene spec and noise of the current episode, for results files."""
         return {"scene": asdict(self.scene), "noise": asdict(self.noise)}
