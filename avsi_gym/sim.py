@@ -311,14 +311,19 @@ class AVSISim:
     def shunt_held(self) -> bool:
         return bool(self.data.eq_active[self.shunt_weld])
 
+    def grip_forces_world(self) -> dict[str, np.ndarray]:
+        """Force, N, world frame, that each arm's grip carries: PSM1's grasp of the rim,
+        PSM2's weld to the shunt (zero where the arm holds nothing). An arm's wrench
+        estimate (CRTK ``measured_cf``) reads this load."""
+        psm1 = self._equality_translation_force(self.grasp_eq[self.events.psm1_grasp_vertex]) if self.psm1_holding else np.zeros(3)
+        psm2 = self._equality_translation_force(self.shunt_weld) if self.shunt_held else np.zeros(3)
+        return {"psm1": psm1, "psm2": psm2}
+
     def grip_forces(self) -> tuple[float, float]:
-        """Force magnitude, N, on PSM1's grasp of the rim and on PSM2's grip of the shunt
-        (0 where the arm holds nothing): what each arm's wrench estimate (CRTK
-        ``measured_cf``) reads of its load. PSM1's is the one its slip test compares
-        with the jaw's holding force."""
-        psm1 = self.equality_force(self.grasp_eq[self.events.psm1_grasp_vertex]) if self.psm1_holding else 0.0
-        psm2 = self.equality_force(self.shunt_weld) if self.shunt_held else 0.0
-        return psm1, psm2
+        """Magnitudes, N, of :meth:`grip_forces_world`: (PSM1, PSM2). PSM1's is the force
+        its slip test compares with the jaw's holding force."""
+        forces = self.grip_forces_world()
+        return float(np.linalg.norm(forces["psm1"])), float(np.linalg.norm(forces["psm2"]))
 
     def capture_candidate(self) -> tuple[int | None, float]:
         """The rim vertex the closing PSM1 jaw would clamp and the rim height
@@ -347,6 +352,13 @@ class AVSISim:
         d = self.data
         rows = (d.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (d.efc_id == eq)
         return float(np.linalg.norm(d.efc_force[rows]))
+
+    def _equality_translation_force(self, eq: int) -> np.ndarray:
+        """The world-frame force of an active connect or weld constraint: its first three
+        rows, the position rows (a weld's last three are its torque)."""
+        d = self.data
+        rows = np.flatnonzero((d.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (d.efc_id == eq))
+        return d.efc_force[rows[:3]].copy() if rows.size >= 3 else np.zeros(3)
 
     def grasped_pull(self) -> float:
         """Outward displacement of the grasped rim point from its rest position."""

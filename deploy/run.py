@@ -64,9 +64,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"avsi-dvrk run: {exc}", file=sys.stderr)
         return 2
     control_dt = args.speed_scale / config.rate_hz
-    from avsi_gym.dvrk.runner import PolicyContext
+    from avsi_gym.dvrk.runner import GripForceGauge, PolicyContext
 
-    context = PolicyContext.for_trial(config.shunt_od_m, control_dt)
+    context = PolicyContext.for_trial(config.shunt_od_m, control_dt, grip_forces=GripForceGauge())
     policy = _load_policy(args, context)
     if policy is None:
         return 2

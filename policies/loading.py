@@ -241,7 +241,7 @@ def _force_sensor(env: gym.Env, source: Path):
     if not callable(read):
         raise PolicyLoadError(
             f"{source}: the model observes grip forces, and {type(env.unwrapped).__name__} provides none "
-            "(it has no grip_forces())"
+            "(it has no grip_forces(); avsi-dvrk run reads them from the arms' measured_cf)"
         )
     return read
 

@@ -140,7 +140,8 @@ def test_exact_topic_names_and_types(procs, cp_type):
     try:
         types, pubs, subs = _topic_types(procs)
         cp = f"geometry_msgs/{cp_type}"
-        robot_out = {"measured_cp": cp, "setpoint_cp": cp, "operating_state": "crtk_msgs/OperatingState", "jaw/measured_js": "sensor_msgs/JointState"}
+        robot_out = {"measured_cp": cp, "setpoint_cp": cp, "operating_state": "crtk_msgs/OperatingState", "jaw/measured_js": "sensor_msgs/JointState",
+                     "measured_cf": "geometry_msgs/WrenchStamped"}  # fmt: skip
         robot_in = {
             "state_command": "crtk_msgs/StringStamped",
             "move_cp": cp,
@@ -159,6 +160,8 @@ def test_exact_topic_names_and_types(procs, cp_type):
             assert any(n.startswith("/fake_") for n in pubs[f"{ns}/{rel}"]), rel
         for rel in robot_in:
             assert any(n.startswith("/fake_") for n in subs[f"{ns}/{rel}"]), rel
+        wait_for(lambda: arm.state().force_base is not None, 5.0, "measured_cf")
+        assert arm.state().force_base.tolist() == [0.0, 0.0, 0.0]  # a fake arm carries no load
     finally:
         arm.close()
 

@@ -15,7 +15,7 @@ from avsi_gym.dvrk.arm import ENABLED, Arm, ArmState
 from avsi_gym.dvrk.camera import Camera, CameraFrame
 from avsi_gym.dvrk.config import parse_config
 from avsi_gym.dvrk.observation import ARMS
-from avsi_gym.dvrk.runner import PolicyContext, RunLog, Runner
+from avsi_gym.dvrk.runner import GripForceGauge, PolicyContext, RunLog, Runner, RunnerError
 from avsi_gym.dvrk.sim_server import SimDvrk
 from avsi_gym.perception.pipeline import RimPerception
 from avsi_gym.perception.render import PAINTED_RIM_THICKNESS
@@ -31,10 +31,13 @@ class BenchArm(Arm):
         self.commands: list[tuple[str, object]] = []
         self.holds = 0
         self.operating_state = ENABLED
+        self.force_base: np.ndarray | None = None  # measured_cf, N, when this arm publishes one
 
     def state(self) -> ArmState:
         now = time.monotonic()
-        return ArmState(self.T.copy(), self.jaw, now, now, self.operating_state == ENABLED, True, False, self.operating_state)
+        force = None if self.force_base is None else self.force_base.copy()
+        return ArmState(self.T.copy(), self.jaw, now, now, self.operating_state == ENABLED, True, False, self.operating_state,
+                        force_base=force)  # fmt: skip
 
     def move_cp(self, T):
         self.commands.append(("move_cp", T))
@@ -83,7 +86,7 @@ def _runner(bench, tmp_path, time_limit_s=0.4, policy=None, **kwargs):
     doc["task"]["time_limit_s"] = time_limit_s
     config = parse_config(doc)
     arms = {n: BenchArm(n, snapshot[n][0], snapshot[n][2]) for n in ARMS}
-    context = PolicyContext.for_trial(config.shunt_od_m, 1.0 / config.rate_hz)
+    context = PolicyContext.for_trial(config.shunt_od_m, 1.0 / config.rate_hz, grip_forces=GripForceGauge())
     policy = policy or ScriptedPolicy.for_env(context)
     log = RunLog(tmp_path / "run", None)
     return Runner(config, arms, StillCamera(frame), perception, policy, context, log, **kwargs), arms
@@ -172,6 +175,48 @@ def test_a_malformed_action_ends_the_run_before_anything_is_sent(bench, tmp_path
     summary = runner.run()
     assert summary["status"] == "error" and "NaN or infinite" in summary["detail"]
     assert all(arm.commands == [] and arm.holds >= 1 for arm in arms.values())
+
+
+class ForceReadingPolicy:
+    """The scripted controller, reading the grip forces each tick as a force-observing residual does."""
+
+    def __init__(self, context: PolicyContext, on_tick=None) -> None:
+        self.context, self.on_tick, self.seen = context, on_tick, []
+        self.scripted = ScriptedPolicy.for_env(context)
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        self.seen.append(self.context.grip_forces())
+        if self.on_tick is not None:
+            self.on_tick(len(self.seen))
+        return self.scripted.predict(obs, episode_start=episode_start)
+
+
+def test_a_force_observing_policy_reads_measured_cf_less_its_first_reading(bench, tmp_path):
+    runner, arms = _runner(bench, tmp_path, dry_run=True)
+    offsets = {"psm1": np.array([0.5, -1.0, 2.0]), "psm2": np.array([0.0, 0.3, -0.2])}
+    for name, arm in arms.items():
+        arm.force_base = offsets[name].copy()
+
+    def load_the_rim(tick: int) -> None:  # after the first tick PSM1 feels 5 N (3-4-5) more
+        arms["psm1"].force_base = offsets["psm1"] + [3.0, 0.0, 4.0]
+
+    runner.policy = ForceReadingPolicy(runner.context, load_the_rim)
+    summary = runner.run()
+    assert summary["status"] == "time_limit"
+    assert runner.policy.seen[0] == (0.0, 0.0)  # the tare: a dVRK's wrench estimate is offset
+    assert all(f == pytest.approx((5.0, 0.0)) for f in runner.policy.seen[1:])
+    assert _events(tmp_path, "tick")[1]["measured"]["psm1"]["force_base"] == pytest.approx([3.5, -1.0, 6.0])
+
+
+def test_a_force_observing_policy_without_measured_cf_stops_before_anything_is_sent(bench, tmp_path):
+    runner, arms = _runner(bench, tmp_path, time_limit_s=5.0)
+    arms["psm1"].force_base = np.zeros(3)  # PSM2 publishes none
+    runner.policy = ForceReadingPolicy(runner.context)
+    summary = runner.run()
+    assert summary["status"] == "error" and "psm2 publishes no measured_cf" in summary["detail"]
+    assert all(arm.commands == [] and arm.holds >= 1 for arm in arms.values())
+    with pytest.raises(RunnerError, match="psm1 publishes no measured_cf"):
+        GripForceGauge()()  # nothing measured yet
 
 
 def test_policy_context_stands_in_for_the_env():

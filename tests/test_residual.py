@@ -372,10 +372,12 @@ def test_force_observing_compact_model_loads_and_is_the_baseline_at_zero(tmp_pat
     assert run_episode(env, make_policy(str(path), env, "dilation_screw"), seed=SEED) == scripted
     # Metadata that disagrees with the model's spaces is refused, naming the file.
     # The hardware runner's context has no simulator to read forces from (a dVRK's measured_cf is not wired yet).
-    from avsi_gym.dvrk.runner import PolicyContext
+    from avsi_gym.dvrk.runner import GripForceGauge, PolicyContext
 
     with pytest.raises(PolicyLoadError, match=r"force\.zip.*observes grip forces"):
         load_policy(path, PolicyContext.for_trial(0.008, 0.04, active_arms=("psm1",)))
+    # avsi-dvrk run's context reads them from the arms' measured_cf (tests/test_dvrk_runner.py).
+    load_policy(path, PolicyContext.for_trial(0.008, 0.04, active_arms=("psm1",), grip_forces=GripForceGauge()))
     path.with_suffix(".json").write_text(json.dumps({**meta, "residual": {**meta["residual"], "observe_forces": False}}))
     with pytest.raises(PolicyLoadError, match=r"force\.zip.*observation space"):
         load_policy(path, env)

@@ -57,6 +57,7 @@ class ArmState:
     busy: bool
     operating_state: str = ENABLED
     T_base_setpoint: np.ndarray | None = None  # (4, 4) current commanded pose, when known
+    force_base: np.ndarray | None = None  # (3,) estimated tip force (CRTK measured_cf), N, base frame, when published
 
     @property
     def position(self) -> np.ndarray:

@@ -5,6 +5,7 @@ dVRK 2.x serves each arm under a namespace (``/PSM1``, ``/PSM2``)::
     measured_cp, setpoint_cp     robot -> us   geometry_msgs/PoseStamped (TransformStamped before dVRK 2.2)
     operating_state              robot -> us   crtk_msgs/OperatingState (state, is_homed, is_busy)
     jaw/measured_js              robot -> us   sensor_msgs/JointState (one angle, rad)
+    measured_cf                  robot -> us   geometry_msgs/WrenchStamped (estimated tip wrench; optional)
     state_command                us -> robot   crtk_msgs/StringStamped ("enable", "home", ...)
     move_cp, servo_cp            us -> robot   as measured_cp
     jaw/move_jp, jaw/servo_jp    us -> robot   sensor_msgs/JointState
@@ -82,6 +83,7 @@ class CrtkTopics:
     move_cp: str = "move_cp"
     servo_cp: str = "servo_cp"
     jaw_measured_js: str | None = "jaw/measured_js"
+    measured_cf: str | None = "measured_cf"
     jaw_move_jp: str | None = "jaw/move_jp"
     jaw_servo_jp: str | None = "jaw/servo_jp"
     hold: str | None = "hold"
@@ -285,11 +287,15 @@ class CrtkArmServer:
         t = topics
         self._rospy = rospy
         self._cp, self._OperatingState, self._JointState = cp_message_class(t.cp_type), operating_state_class(), sensor_msgs.msg.JointState
+        import geometry_msgs.msg
+
+        self._Wrench = geometry_msgs.msg.WrenchStamped
         self._pubs = {
             "measured_cp": rospy.Publisher(t.topic("measured_cp"), self._cp, queue_size=1),
             "setpoint_cp": rospy.Publisher(t.topic("setpoint_cp"), self._cp, queue_size=1),
             "operating_state": rospy.Publisher(t.topic("operating_state"), self._OperatingState, queue_size=1, latch=True),
             "jaw_measured_js": rospy.Publisher(t.topic("jaw_measured_js"), self._JointState, queue_size=1),
+            "measured_cf": rospy.Publisher(t.topic("measured_cf"), self._Wrench, queue_size=1),
         }
         self._subs = [
             rospy.Subscriber(t.topic("state_command"), string_stamped_class(), lambda m: on_state_command(m.string)),
@@ -301,8 +307,9 @@ class CrtkArmServer:
         ]
 
     def publish(self, T_measured: np.ndarray, T_setpoint: np.ndarray, jaw: float,
-                state: str, homed: bool, busy: bool, stamp=None) -> None:  # fmt: skip
-        """One tick of the arm's state topics, all with one stamp (default: now)."""
+                state: str, homed: bool, busy: bool, stamp=None, force_base: np.ndarray | None = None) -> None:  # fmt: skip
+        """One tick of the arm's state topics, all with one stamp (default: now);
+        ``measured_cf`` only with ``force_base`` (N, base frame; the torque sent is zero)."""
         stamp = self._rospy.Time.now() if stamp is None else stamp
         self._pubs["measured_cp"].publish(pose_to_msg(T_measured, self._cp, stamp))
         self._pubs["setpoint_cp"].publish(pose_to_msg(T_setpoint, self._cp, stamp))
@@ -312,6 +319,11 @@ class CrtkArmServer:
         js = self._JointState(position=[jaw])
         js.header.stamp = stamp
         self._pubs["jaw_measured_js"].publish(js)
+        if force_base is not None:
+            cf = self._Wrench()
+            cf.header.stamp = stamp
+            cf.wrench.force.x, cf.wrench.force.y, cf.wrench.force.z = (float(v) for v in force_base)
+            self._pubs["measured_cf"].publish(cf)
 
 
 def _first_position(msg) -> float:
@@ -341,6 +353,7 @@ class CrtkArm(Arm):
         self._setpoint: tuple[np.ndarray, float] | None = None  # T, received
         self._op: Any = None
         self._jaw: float | None = None
+        self._force: np.ndarray | None = None
         t = topics
         self._subs = [
             rospy.Subscriber(t.topic("measured_cp"), self._cp_class, self._on_measured_cp, queue_size=1),
@@ -350,6 +363,10 @@ class CrtkArm(Arm):
             self._subs.append(rospy.Subscriber(t.topic("setpoint_cp"), self._cp_class, self._on_setpoint_cp, queue_size=1))
         if t.jaw_measured_js:
             self._subs.append(rospy.Subscriber(t.topic("jaw_measured_js"), self._JointState, self._on_jaw, queue_size=1))
+        if t.measured_cf:
+            import geometry_msgs.msg
+
+            self._subs.append(rospy.Subscriber(t.topic("measured_cf"), geometry_msgs.msg.WrenchStamped, self._on_measured_cf, queue_size=1))
         self._pubs: dict[str, Any] = {
             "state_command": rospy.Publisher(t.topic("state_command"), self._StringStamped, queue_size=10),
             "move_cp": rospy.Publisher(t.topic("move_cp"), self._cp_class, queue_size=1),
@@ -401,6 +418,11 @@ class CrtkArm(Arm):
         with self._cond:
             self._jaw = float(msg.position[0]) if len(msg.position) else float("nan")
 
+    def _on_measured_cf(self, msg) -> None:
+        f = msg.wrench.force
+        with self._cond:
+            self._force = np.array([f.x, f.y, f.z], dtype=np.float64)
+
     # ---- Arm --------------------------------------------------------------
 
     def state(self) -> ArmState:
@@ -425,6 +447,7 @@ class CrtkArm(Arm):
             busy=bool(op.is_busy),
             operating_state=str(op.state),
             T_base_setpoint=None if self._setpoint is None else self._setpoint[0].copy(),
+            force_base=None if self._force is None else self._force.copy(),
         )
 
     def wait_connected(self, timeout_s: float) -> None:

@@ -20,7 +20,7 @@ arms:
     topics: {}                # renames, relative to namespace unless absolute, e.g.
                               #   {measured_cp: position_cartesian_current, hold: null}
                               # keys: measured_cp setpoint_cp operating_state state_command move_cp
-                              #   servo_cp jaw_measured_js jaw_move_jp jaw_servo_jp hold
+                              #   servo_cp jaw_measured_js jaw_move_jp jaw_servo_jp hold measured_cf
                               #   operating_state_type string_stamped_type
     workspace:                # box of the tool tip in PSM1's base frame (its measured_cp frame), m
       min: [-0.08, -0.08, -0.20]

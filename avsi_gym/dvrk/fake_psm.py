@@ -166,7 +166,7 @@ class FakePsmNode:
                 T, jaw = self.model.T_setpoint.copy(), self.model.jaw
                 state, homed, busy = self.model.state, self.model.homed, self.model.busy
             last = now
-            self._server.publish(T, T, jaw, state, homed, busy)
+            self._server.publish(T, T, jaw, state, homed, busy, force_base=np.zeros(3))  # no load on a fake arm
             next_tick += period
             time.sleep(max(next_tick - time.monotonic(), 0.0))
 

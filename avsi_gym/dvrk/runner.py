@@ -78,6 +78,39 @@ class RunnerError(RuntimeError):
     """The run cannot start or go on; the message says why."""
 
 
+class GripForceGauge:
+    """The grip forces a force-observing residual reads on a dVRK (``AVSIEnv.grip_forces``
+    in the simulator): per arm, the magnitude of its ``measured_cf`` force less the
+    reading of the run's first tick, when PSM1 holds nothing and PSM2 only the shunt
+    (a tare: the dVRK's wrench estimate has an offset of its own).
+
+    The runner feeds it every tick's states (:meth:`update`); a policy calls it.
+    """
+
+    def __init__(self) -> None:
+        self._tare: dict[str, np.ndarray] = {}
+        self._states: Mapping[str, ArmState] = {}
+
+    def update(self, states: Mapping[str, ArmState]) -> None:
+        self._states = states
+        for name, state in states.items():
+            if name not in self._tare and state.force_base is not None:
+                self._tare[name] = np.asarray(state.force_base, dtype=np.float64).copy()
+
+    def __call__(self) -> tuple[float, float]:
+        """(PSM1, PSM2) in N; RunnerError for an arm that publishes no ``measured_cf``."""
+        forces = []
+        for name in ARMS:
+            state = self._states.get(name)
+            if state is None or state.force_base is None or name not in self._tare:
+                raise RunnerError(
+                    f"{name} publishes no measured_cf (its estimated wrench), which this policy observes; "
+                    "enable it on the dVRK or set the topic in dvrk.yaml"
+                )
+            forces.append(float(np.linalg.norm(np.asarray(state.force_base) - self._tare[name])))
+        return forces[0], forces[1]
+
+
 class Policy(Protocol):
     def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True) -> tuple[np.ndarray, Any]: ...
 
@@ -91,16 +124,20 @@ class PolicyContext:
     base_scene: SceneSpec
     control_dt: float
     action_space: gym.spaces.Box
+    grip_forces: GripForceGauge | None = None
+    """Where a force-observing residual reads the grip forces (``AVSIEnv.grip_forces``'s
+    stand-in); None: the policy may not observe forces."""
 
     @classmethod
-    def for_trial(cls, shunt_od_m: float, control_dt: float, active_arms: tuple[str, ...] = ARMS) -> PolicyContext:
+    def for_trial(cls, shunt_od_m: float, control_dt: float, active_arms: tuple[str, ...] = ARMS,
+                  grip_forces: GripForceGauge | None = None) -> PolicyContext:  # fmt: skip
         """The context of ``AVSI/ShuntInsertion-v0`` with this shunt."""
         from dataclasses import replace
 
         base = SceneSpec()
         scene = replace(base, shunt=replace(base.shunt, outer_diameter=float(shunt_od_m)))
         space = gym.spaces.Box(-1.0, 1.0, shape=(ARM_ACTION_DIM * len(active_arms),), dtype=np.float32)
-        return cls(tuple(active_arms), scene, float(control_dt), space)
+        return cls(tuple(active_arms), scene, float(control_dt), space, grip_forces)
 
     @property
     def unwrapped(self) -> PolicyContext:
@@ -321,6 +358,8 @@ class Runner:
         if t_policy >= self.config.time_limit_s - 1e-9:
             return "time_limit", f"{self.config.time_limit_s:g} s of trial time"
         obs = build_observation(self.estimate, T_world_tip, jaws, self.stage, self.config.shunt_od_m, t_policy / self.config.time_limit_s)
+        if self.context.grip_forces is not None:
+            self.context.grip_forces.update(states)
         action, _ = self.policy.predict(obs, episode_start=np.array([self.ticks == 0]), deterministic=True)
         action = np.asarray(action, dtype=np.float64)
         setpoints = mapper.step(action, T_world_tip)  # ValueError for a malformed action: the run ends, arms held
@@ -332,7 +371,8 @@ class Runner:
             stage=self.stage,
             obs=obs,
             action=action,
-            measured={n: {"T_base_tip": s.T_base_tip, "jaw": s.jaw, "p_world": T_world_tip[n][:3, 3]} for n, s in states.items()},
+            measured={n: {"T_base_tip": s.T_base_tip, "jaw": s.jaw, "p_world": T_world_tip[n][:3, 3], "force_base": s.force_base}
+                      for n, s in states.items()},  # fmt: skip
             commands=commands,
         )
         if commands and self.confirm is not None and not self.confirm(self._describe(commands, T_world_tip)):

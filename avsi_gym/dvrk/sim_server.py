@@ -218,13 +218,15 @@ class SimDvrk:
                     "vessel_angle_deg": float(math.degrees(self.base.scene.vessel_angle)),
                 }
 
-    def _read_state(self) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
-        """Per arm: measured tip, setpoint (both base frame) and jaw angle, now."""
+    def _read_state(self) -> dict[str, tuple[np.ndarray, np.ndarray, float, np.ndarray]]:
+        """Per arm: measured tip, setpoint (both base frame), jaw angle and the load on
+        its grip (``AVSISim.grip_forces_world``, base frame: its ``measured_cf``), now."""
         sim = self.base.sim
+        forces = sim.grip_forces_world()
         out = {}
         for n in ARMS:
             T = self.arms[n].T_base_world
-            out[n] = (T @ sim.tip_pose(n), T @ pose(sim.arms[n].R_set, sim.arms[n].p_set), sim.jaw_angle(n))
+            out[n] = (T @ sim.tip_pose(n), T @ pose(sim.arms[n].R_set, sim.arms[n].p_set), sim.jaw_angle(n), T[:3, :3] @ forces[n])
         return out
 
     # ---- commands (rospy threads) ---------------------------------------------
@@ -345,8 +347,8 @@ class SimDvrk:
                 ops = {n: (s.model.state, s.model.homed, s.model.busy) for n, s in self.arms.items()}
                 stamp = rospy.Time.from_sec(self.sim_time)  # the robot's stamps are on its (simulated) clock
             for n in ARMS:
-                T_meas, T_set, jaw = snapshot[n]
-                servers[n].publish(T_meas, T_set, jaw, *ops[n], stamp=stamp)
+                T_meas, T_set, jaw, force = snapshot[n]
+                servers[n].publish(T_meas, T_set, jaw, *ops[n], stamp=stamp, force_base=force)
             time.sleep(period)
 
 

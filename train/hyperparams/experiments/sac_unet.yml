@@ -1,0 +1,38 @@
+# Experiment sac_unet (README, "Residual RL", experiments after the shipped model): trained and
+# evaluated with the paper's perception pipeline (the shipped U-Net, as in Table I) instead of
+# the oracle rim fit; acting on PSM2's 6 dimensions with alpha > 0 only (compact_action);
+# otherwise sac_grid_ent's recipe (time penalty 0.5/s, entropy coefficient 0.001).
+#   avsi-train residual --env AVSI/InsertionResidual-v0 --algo sac --n-envs 2 --seed 0 \
+#       --hyperparams train/hyperparams/experiments/sac_unet.yml --out runs/sac_unet
+# Why: sac_force_psm2's 5k-step model, 30/30 on the oracle's held-out seeds, was 71/90 against
+# the scripted controller's 74/90 on Table I's three hardest cells, which perceive with the U-Net.
+
+AVSI/InsertionResidual-v0:
+  n_timesteps: !!float 3e4
+  policy: MlpPolicy
+  n_envs: 2
+  env_kwargs:
+    perception: unet     # Table I's pipeline: segmentation, deprojection, RANSAC (0.4 s per reset)
+    randomize: true      # angle U(0, 30) deg, OD U(8, 14) mm, latex stiffness and friction
+    grid_fraction: 0.5   # half the episodes on Table I's grid: {0, 15, 30} deg x {8, 14} mm
+    noise: true          # the paper's error sources
+    reward_weights: {time: 0.5}
+    compact_action: true  # the default insertion alpha: PSM2's translation and rotation at 0.2
+  learning_rate: !!float 3e-4
+  buffer_size: 200000
+  batch_size: 256
+  learning_starts: 2000
+  gamma: 0.995           # episodes of 200-600 steps end in the success payout
+  tau: 0.005
+  train_freq: 1
+  gradient_steps: -1     # one update per env transition, whatever n_envs
+  ent_coef: 0.001
+  policy_kwargs: "dict(net_arch=[256, 256])"
+  callback: train.residual.ZeroResidualInit
+
+avsi-train:
+  AVSI/InsertionResidual-v0:
+    critic_warmup_steps: 1000
+    eval_freq: 5000
+    eval_episodes: 30
+    checkpoint_freq: 10000
