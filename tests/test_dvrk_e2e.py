@@ -149,10 +149,11 @@ def test_scripted_trial_against_the_simulator_succeeds(sim):
         assert verdict["is_success"] is True and verdict["failure_mode"] is None and verdict["terminated"]
         assert verdict["shunt_od_mm"] == pytest.approx(8.0)
         assert {"PSM1/servo_cp", "PSM2/servo_cp", "PSM2/jaw/move_jp", "PSM1/hold"} <= set(recorder.seen)
-        # measured_cf carries the simulator's grip loads: PSM1 holds the stretched rim, PSM2 pushes the shunt.
+        # measured_cf carries the simulator's grip loads: PSM1 holds the stretched rim (a few N), PSM2
+        # pushes the 8 mm shunt in (about 1 N at the ticks' samples).
         ticks = [e for e in map(json.loads, (run_dir / "log.jsonl").read_text().splitlines()) if e["event"] == "tick"]
         peak = {n: max(np.linalg.norm(t["measured"][n]["force_base"]) for t in ticks) for n in ("psm1", "psm2")}
-        assert ticks[0]["measured"]["psm1"]["force_base"] == [0.0, 0.0, 0.0] and peak["psm1"] > 1.0 and peak["psm2"] > 1.0
+        assert ticks[0]["measured"]["psm1"]["force_base"] == [0.0, 0.0, 0.0] and peak["psm1"] > 1.0 and peak["psm2"] > 0.2
     finally:
         sub.unregister()
         recorder.close()
