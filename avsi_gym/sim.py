@@ -293,7 +293,7 @@ class AVSISim:
         if not self.psm1_holding:
             return
         eq = self.grasp_eq[ev.psm1_grasp_vertex]
-        force = self.equality_force(eq)
+        force = float(np.linalg.norm(self.equality_force_world(eq)))
         pull = self.grasped_pull()
         if self.data.eq_active[eq]:
             ev.max_pull = max(ev.max_pull, pull)
@@ -315,8 +315,8 @@ class AVSISim:
         """Force, N, world frame, that each arm's grip carries: PSM1's grasp of the rim,
         PSM2's weld to the shunt (zero where the arm holds nothing). An arm's wrench
         estimate (CRTK ``measured_cf``) reads this load."""
-        psm1 = self._equality_translation_force(self.grasp_eq[self.events.psm1_grasp_vertex]) if self.psm1_holding else np.zeros(3)
-        psm2 = self._equality_translation_force(self.shunt_weld) if self.shunt_held else np.zeros(3)
+        psm1 = self.equality_force_world(self.grasp_eq[self.events.psm1_grasp_vertex]) if self.psm1_holding else np.zeros(3)
+        psm2 = self.equality_force_world(self.shunt_weld) if self.shunt_held else np.zeros(3)
         return {"psm1": psm1, "psm2": psm2}
 
     def grip_forces(self) -> tuple[float, float]:
@@ -348,12 +348,7 @@ class AVSISim:
         engagement = min(q[best, 2], FINGER_LENGTH - JAW_CENTRE_TO_TIPS) + JAW_CENTRE_TO_TIPS
         return int(self.rim_vertices[best]), float(engagement)
 
-    def equality_force(self, eq: int) -> float:
-        d = self.data
-        rows = (d.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (d.efc_id == eq)
-        return float(np.linalg.norm(d.efc_force[rows]))
-
-    def _equality_translation_force(self, eq: int) -> np.ndarray:
+    def equality_force_world(self, eq: int) -> np.ndarray:
         """The world-frame force of an active connect or weld constraint: its first three
         rows, the position rows (a weld's last three are its torque)."""
         d = self.data

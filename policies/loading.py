@@ -162,9 +162,9 @@ class ResidualModelPolicy:
         self.model, self.source = model, Path(source)
         n_env = int(np.prod(env.action_space.shape))
         residual = meta.get("residual", meta)  # best_model.json nests it; config.json too
-        self.observe_forces = bool(residual.get("observe_forces", False))
+        observe_forces = bool(residual.get("observe_forces", False))
         action_dims = residual.get("action_dims")
-        n_model = _check_spaces(model, n_env, self.source, self.observe_forces, action_dims, residual.get("task"))
+        n_model = _check_spaces(model, n_env, self.source, observe_forces, action_dims, residual.get("task"))
         self.task = residual.get("task") or ("dilation" if n_model == ARM_ACTION_DIM else "insertion")
         if "alpha" not in residual:
             warnings.warn(f"{self.source}: no metadata beside it; assuming the default alpha and task {self.task!r}",
@@ -175,7 +175,7 @@ class ResidualModelPolicy:
         self.alpha = residual_alpha(alpha, n_model // ARM_ACTION_DIM)
         self.dims = slice(0, n_model)  # a 7-wide (dilation) residual drives PSM1, the first arm
         self.action_dims = np.arange(n_model) if action_dims is None else np.asarray(action_dims, dtype=int)
-        self.read_forces = _force_sensor(env, self.source) if self.observe_forces else None
+        self.read_forces = _force_sensor(env, self.source) if observe_forces else None
         trained = residual.get("scripted_config") or {}
         # The table's ablation (config) decides dilate/screw; the rest of the tuning is the training's.
         base_config = replace(ScriptedConfig(**trained), dilate=config.dilate, screw=config.screw) if config else ScriptedConfig(**trained)

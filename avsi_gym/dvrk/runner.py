@@ -102,7 +102,7 @@ class GripForceGauge:
         forces = []
         for name in ARMS:
             state = self._states.get(name)
-            if state is None or state.force_base is None or name not in self._tare:
+            if state is None or state.force_base is None:  # update() tares every force it sees
                 raise RunnerError(
                     f"{name} publishes no measured_cf (its estimated wrench), which this policy observes; "
                     "enable it on the dVRK or set the topic in dvrk.yaml"
