@@ -17,9 +17,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from avsi_gym.cli import non_negative_int
+from policies.scripted import EXPERIMENTS, experiment_config
 
-EXPERIMENTS = {"dilation_screw": (True, True), "dilation_only": (True, False), "no_dilation": (False, True)}
-"""Table I's ablations of the scripted controller: (dilate, screw)."""
 ENV_CONTROL_DT = 0.04
 """The envs' control period: a learned model was trained on steps this long."""
 
@@ -78,11 +77,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _load_policy(args, context):
     from policies.loading import PolicyLoadError, load_policy
-    from policies.scripted import ScriptedConfig
 
-    dilate, screw = EXPERIMENTS[args.experiment]
     try:
-        return load_policy(args.policy, context, ScriptedConfig(dilate=dilate, screw=screw))
+        return load_policy(args.policy, context, experiment_config(args.experiment))
     except (FileNotFoundError, PolicyLoadError) as exc:
         print(f"avsi-dvrk run: {exc}", file=sys.stderr)
         return None

@@ -10,6 +10,7 @@ import zlib
 from dataclasses import asdict, dataclass
 
 EXPERIMENTS = ("no_dilation", "dilation_only", "dilation_screw")
+"""Table I's experiments (``policies.scripted.EXPERIMENTS`` says what each runs)."""
 
 
 @dataclass(frozen=True)
@@ -71,10 +72,9 @@ def make_policy(policy: str, env, experiment: str):
     runs the same env whatever the policy.
     """
     from policies.loading import load_policy
-    from policies.scripted import ScriptedConfig
+    from policies.scripted import experiment_config
 
-    config = ScriptedConfig(dilate=experiment != "no_dilation", screw=experiment == "dilation_screw")
-    return load_policy(policy, env, config)
+    return load_policy(policy, env, experiment_config(experiment))
 
 
 def make_env(cell: Cell, perception: str = "unet", render_mode: str | None = None, **kwargs):

@@ -29,7 +29,7 @@ from avsi_gym.envs import _docs
 from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT, observation_bounds
 from avsi_gym.envs.reward import RewardWeights, ShapedReward
 from avsi_gym.motion import ARM_ACTION_DIM
-from policies.scripted import ScriptedConfig, ScriptedPolicy
+from policies.scripted import ScriptedConfig, ScriptedPolicy, experiment_config
 
 ARM_ALPHA: tuple[float, ...] = (0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.0)
 """Default ``alpha`` of one arm: translation and rotation may change by 20% of the
@@ -66,6 +66,11 @@ RESIDUAL_BASES: dict[str, str] = {
 """Registered residual id -> the base env it wraps."""
 
 REWARD_MODES = ("shaped", "sparse")
+
+ABLATIONS = ("no_dilation", "dilation_only")
+"""Table I's ablations a residual can train on too (``ablation_fraction``), equally likely."""
+ABLATION_STREAM = 0x61626C
+"""Mixed into a reset seed for the ablation draw, so it does not replay the env's own draws."""
 
 
 def residual_alpha(alpha: float | Sequence[float] | None, n_arms: int) -> np.ndarray:
@@ -198,6 +203,16 @@ class ResidualWrapper(gym.Wrapper):
     progress potential, rim-strain, time and rim-slip penalties; weights in
     `RewardWeights`). `reward="sparse"`: the base env's 1 on success.
 
+    ## Ablation episodes
+    With `ablation_fraction=p` (insertion and full tasks), each reset is, with
+    probability `p`, one of Table I's ablations instead, equally likely: "No
+    dilation" (the base env skips its dilation, the controller its grasp, its
+    dilation and its rim release) or "Dilation only" (no screw). Evaluation runs
+    a residual under every ablation of the table, so it should have seen them.
+    The draw comes from the reset seed (a generator of its own, seeded anew by each
+    seeded reset), so a seed gives the same experiment with and without a residual;
+    `info["experiment"]` names it.
+
     ## Episode end
     The base env's: terminated when it judges the trial, truncated at its time
     limit or when the physics diverges. Success stays the paper's.
@@ -213,23 +228,25 @@ class ResidualWrapper(gym.Wrapper):
     | `reward_terms`    | the shaped reward's terms (`success`, `progress`, `strain`, `time`, `slip`, `total`, `potential`); present in both reward modes |
     | `sparse_reward`   | the base env's own reward |
 
-    `reset` also puts `base_action` (the first scripted action) in its info.
+    `reset` also puts `base_action` (the first scripted action) and `experiment`
+    (`"dilation_screw"` unless the episode is an ablation) in its info.
 
     ## Arguments
     | argument          | default  | meaning |
     |-------------------|----------|---------|
     | `env`             |          | an AVSI env (any wrapper of `AVSIEnv`) |
     | `alpha`           | None     | residual scale: scalar, 7 per arm, or one per dimension; None: `INSERTION_ALPHA` on insertion, else `ARM_ALPHA` |
-    | `scripted_config` | None     | `ScriptedConfig` of the baseline (default: dilation + screw) |
+    | `scripted_config` | None     | `ScriptedConfig` of the baseline (default: dilation + screw; no dilation on an insertion env made with `dilate=False`) |
     | `reward`          | `"shaped"` | `"shaped"` or `"sparse"` |
     | `reward_weights`  | None     | `RewardWeights` (or a dict of its fields) for the shaped reward |
     | `observe_forces`  | False    | append the two grip forces to the observation |
     | `compact_action`  | False    | act only on the dimensions with `alpha > 0` |
+    | `ablation_fraction` | 0.0    | share of episodes that are one of Table I's ablations (above) |
 
     ## Version history
     * v0: initial release (relative, centimetre observation; slip penalty; PSM1 scripted in insertion).
-      `observe_forces` and `compact_action` added later, off by default (the
-      default observation and action are unchanged).
+      `observe_forces`, `compact_action` and `ablation_fraction` added later, off
+      by default (the default observation, action and episodes are unchanged).
     """
 
     def __init__(
@@ -241,6 +258,7 @@ class ResidualWrapper(gym.Wrapper):
         reward_weights: RewardWeights | dict | None = None,
         observe_forces: bool = False,
         compact_action: bool = False,
+        ablation_fraction: float = 0.0,
     ) -> None:
         super().__init__(env)
         if reward not in REWARD_MODES:
@@ -248,7 +266,13 @@ class ResidualWrapper(gym.Wrapper):
         base = env.unwrapped
         self.n_action = int(np.prod(env.action_space.shape))
         self.alpha = residual_alpha(default_alpha(base.task) if alpha is None else alpha, len(base.active_arms))
+        if scripted_config is None and base.task == "insertion" and not base.dilate:
+            scripted_config = experiment_config("no_dilation")  # the controller must not plan for a rim it never grasped
         self.scripted = ScriptedPolicy.for_env(env, scripted_config)
+        self.scripted_config = self.scripted.config
+        self.ablation_fraction = _ablation_fraction(ablation_fraction, base)
+        self._ablation_rng: np.random.Generator | None = None
+        self.experiment = "dilation_screw"
         self.reward_mode = reward
         if isinstance(reward_weights, dict):
             reward_weights = RewardWeights(**reward_weights)
@@ -267,12 +291,31 @@ class ResidualWrapper(gym.Wrapper):
         forces = np.array(self.env.unwrapped.grip_forces()) if self.observe_forces else None
         return residual_observation(obs, self._base_action, forces)
 
+    def _draw_experiment(self, seed: int | None) -> str:
+        """This episode's Table I experiment: ``dilation_screw`` or, with ``ablation_fraction``, an ablation."""
+        if seed is not None or self._ablation_rng is None:
+            self._ablation_rng = np.random.default_rng(None if seed is None else [ABLATION_STREAM, seed])
+        if self._ablation_rng.uniform() >= self.ablation_fraction:
+            return "dilation_screw"
+        return ABLATIONS[int(self._ablation_rng.integers(len(ABLATIONS)))]
+
+    def _set_experiment(self, experiment: str) -> None:
+        """Point the controller (and the insertion env's own dilation) at ``experiment``."""
+        self.experiment = experiment
+        config = self.scripted_config if experiment == "dilation_screw" else experiment_config(experiment, self.scripted_config)
+        self.scripted = ScriptedPolicy.for_env(self.env, config)
+        base = self.env.unwrapped
+        if base.task == "insertion":
+            base.dilate = config.dilate
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if self.ablation_fraction > 0.0:
+            self._set_experiment(self._draw_experiment(seed))
         obs, info = self.env.reset(seed=seed, options=options)
         self.scripted.reset()
         res_obs = self._observe(obs, starting=True)
         self.shaped.reset(self.env.unwrapped)
-        return res_obs, {**info, "base_action": self._base_action.copy()}
+        return res_obs, {**info, "base_action": self._base_action.copy(), "experiment": self.experiment}
 
     def step(self, action):
         res = np.asarray(action, dtype=np.float32)
@@ -301,11 +344,23 @@ class ResidualWrapper(gym.Wrapper):
             "alpha": self.alpha.tolist(),
             "reward": self.reward_mode,
             "reward_weights": asdict(self.reward_weights),
-            "scripted_config": asdict(self.scripted.config),
+            "scripted_config": asdict(self.scripted_config),
             "task": self.env.unwrapped.task,
             "observe_forces": self.observe_forces,
             "action_dims": self.action_dims.tolist(),
+            "ablation_fraction": self.ablation_fraction,
         }
+
+
+def _ablation_fraction(fraction: float, base: gym.Env) -> float:
+    fraction = float(fraction)
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"ablation_fraction must lie in [0, 1], got {fraction!r}")
+    if fraction > 0.0 and base.task == "dilation":
+        raise ValueError("ablation_fraction needs the insertion or full task: the dilation stage has no ablation")
+    if fraction > 0.0 and base.task == "insertion" and not base.dilate:
+        raise ValueError("ablation_fraction needs an insertion env that dilates: one made with dilate=False is the no-dilation ablation already")
+    return fraction
 
 
 def make_residual_env(
@@ -316,6 +371,7 @@ def make_residual_env(
     reward_weights: RewardWeights | dict | None = None,
     observe_forces: bool = False,
     compact_action: bool = False,
+    ablation_fraction: float = 0.0,
     **env_kwargs: Any,
 ) -> ResidualWrapper:
     """Entry point of the registered residual ids: ``gym.make(base_id, **env_kwargs)`` wrapped.
@@ -327,7 +383,7 @@ def make_residual_env(
         scripted_config = ScriptedConfig(**scripted_config)
     # The outer gym.make checks the wrapper; checking the base env too would only repeat it.
     env = gym.make(base_id, disable_env_checker=True, **env_kwargs)
-    return ResidualWrapper(env, alpha, scripted_config, reward, reward_weights, observe_forces, compact_action)
+    return ResidualWrapper(env, alpha, scripted_config, reward, reward_weights, observe_forces, compact_action, ablation_fraction)
 
 
 def zero_output_layer(model) -> None:

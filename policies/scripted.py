@@ -9,13 +9,14 @@ while tilting the shunt, move down so part of it enters, straighten while PSM1
 moves up and toward the centre, screw (counter-clockwise rotation about the
 rim normal plus descent), then both release (the env retracts both arms).
 
-Ablations: ``dilate=False`` (the paper's "No dilation") and ``screw=False``
-("Dilation only").
+Ablations: ``dilate=False`` (the paper's "No dilation": every step but the grasp
+and dilation, so the screw stays) and ``screw=False`` ("Dilation only");
+:func:`experiment_config` gives Table I's three by name.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gymnasium as gym
 import numpy as np
@@ -48,6 +49,24 @@ class ScriptedConfig:
     """PSM1 gives back this fraction of its pull while PSM2 straightens..."""
     relax_lift: float = 3.0 * MM
     """...and rises this much, releasing some tension (the paper's step 5)."""
+
+
+EXPERIMENTS: dict[str, tuple[bool, bool]] = {
+    "no_dilation": (False, True),
+    "dilation_only": (True, False),
+    "dilation_screw": (True, True),
+}
+"""Table I's experiments -> the controller's (dilate, screw). The paper's "No dilation"
+runs "all steps except for the vessel phantom grasping and dilation", the screw included;
+"Dilation only" releases after straightening."""
+
+
+def experiment_config(experiment: str, base: ScriptedConfig | None = None) -> ScriptedConfig:
+    """``base`` (default tuning if None) with the ablation of Table I's ``experiment``."""
+    if experiment not in EXPERIMENTS:
+        raise ValueError(f"unknown experiment {experiment!r}; Table I's are {', '.join(EXPERIMENTS)}")
+    dilate, screw = EXPERIMENTS[experiment]
+    return replace(base or ScriptedConfig(), dilate=dilate, screw=screw)
 
 
 def _rot_y(angle: float) -> np.ndarray:

@@ -22,7 +22,7 @@ from avsi_gym.envs.reward import RewardWeights
 from eval.trial import make_policy, run_episode
 from policies.loading import SHIPPED_MODELS, PolicyLoadError, load_policy
 from policies.residual import ARM_ALPHA, INSERTION_ALPHA, compose, residual_alpha, residual_observation
-from policies.scripted import ScriptedPolicy
+from policies.scripted import ScriptedConfig, ScriptedPolicy, experiment_config
 from train import residual as train_residual
 
 ORACLE = {"perception": "oracle"}  # the U-Net's weights may not exist yet
@@ -31,10 +31,11 @@ SEED = 3
 FAST_RESET = {"AVSI/InsertionResidual-v0": {"dilate": False}}
 
 
-def scripted_episode(env_id: str, seed: int) -> tuple[list[np.ndarray], list[dict], list[np.ndarray]]:
+def scripted_episode(env_id: str, seed: int, config: ScriptedConfig | None = None,
+                     **env_kwargs) -> tuple[list[np.ndarray], list[dict], list[np.ndarray]]:
     """Observations, infos and actions of the scripted baseline on a plain env."""
-    env = gym.make(env_id, **ORACLE)
-    policy = ScriptedPolicy.for_env(env)
+    env = gym.make(env_id, **ORACLE, **env_kwargs)
+    policy = ScriptedPolicy.for_env(env, config)
     obs, _ = env.reset(seed=seed)
     observations, infos, actions, start = [obs], [], [], True
     while True:
@@ -182,6 +183,47 @@ def test_compact_residual_drives_only_the_dimensions_with_alpha():
 def test_insertion_residual_leaves_the_rim_arm_scripted():
     env = gym.make("AVSI/InsertionResidual-v0", dilate=False, **ORACLE)
     assert env.get_wrapper_attr("alpha").tolist() == [0.0] * 7 + list(np.float32(ARM_ALPHA))
+    env.close()
+
+
+def test_ablation_episodes_are_table1s_ablations_bit_for_bit_at_zero():
+    """With ablation_fraction, a seed's episode is one of Table I's ablations, and a zero
+    residual on it is exactly that ablation's scripted episode on the plain env."""
+    env = gym.make("AVSI/InsertionResidual-v0", ablation_fraction=1.0, shunt_od_mm=8, **ORACLE)
+    first_seed: dict[str, int] = {}
+    for seed in range(16):
+        _, info = env.reset(seed=seed)
+        first_seed.setdefault(info["experiment"], seed)
+    assert set(first_seed) == {"no_dilation", "dilation_only"}
+    for experiment, seed in first_seed.items():
+        base = scripted_episode("AVSI/Insertion-v0", seed, experiment_config(experiment), shunt_od_mm=8,
+                                dilate=experiment != "no_dilation")
+        res = residual_episode(env, seed, lambda obs: np.zeros(14, np.float32))
+        assert_same_episode(base, res)
+    env.close()
+
+
+def test_ablation_draws_follow_the_seed_and_the_fraction():
+    env = gym.make("AVSI/InsertionResidual-v0", ablation_fraction=0.4, **ORACLE)
+    draw = env.get_wrapper_attr("_draw_experiment")
+    draws = [draw(seed) for seed in range(3000)]
+    assert draws == [draw(seed) for seed in range(3000)]  # a seeded reset always draws the same
+    # The insertion env's own dilation follows the episode's experiment, back and forth.
+    for experiment in ("no_dilation", "dilation_screw"):
+        _, info = env.reset(seed=draws.index(experiment))
+        assert info["experiment"] == experiment
+        assert env.unwrapped.dilate == (experiment != "no_dilation")
+    share = {e: draws.count(e) / len(draws) for e in ("no_dilation", "dilation_only", "dilation_screw")}
+    assert abs(share["dilation_screw"] - 0.6) < 0.03 and abs(share["no_dilation"] - 0.2) < 0.025, share
+    unseeded = [draw(None) for _ in range(50)]  # unseeded resets go on drawing from the last seed's stream
+    assert len(set(unseeded)) > 1
+    assert gym.make("AVSI/InsertionResidual-v0", **ORACLE).reset(seed=0)[1]["experiment"] == "dilation_screw"
+    for kwargs, message in [({"ablation_fraction": 1.5}, r"\[0, 1\]"),
+                            ({"ablation_fraction": 0.5, "dilate": False}, "no-dilation ablation already")]:
+        with pytest.raises(ValueError, match=message):
+            gym.make("AVSI/InsertionResidual-v0", **kwargs, **ORACLE)
+    with pytest.raises(ValueError, match="dilation stage has no ablation"):
+        gym.make("AVSI/DilationResidual-v0", ablation_fraction=0.5, **ORACLE)
     env.close()
 
 

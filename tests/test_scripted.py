@@ -10,7 +10,7 @@ import pytest
 
 import avsi_gym  # noqa: F401
 from eval.trial import Cell, make_env, make_policy, run_episode, run_trial, trial_seed
-from policies.scripted import ScriptedConfig, ScriptedPolicy
+from policies.scripted import EXPERIMENTS, ScriptedConfig, ScriptedPolicy, experiment_config
 
 
 @pytest.mark.parametrize("od", [8, 14])
@@ -33,6 +33,27 @@ def test_without_the_screw_the_large_shunt_catches_on_the_rim():
     info, _ = run_episode(env, make_policy("scripted", env, cell.experiment), seed=0)
     assert info["failure_mode"] == "S" and not info["is_success"]
     assert info["outcome"]["enclosed_fraction"] < 1.0
+
+
+@pytest.mark.parametrize(("experiment", "dilates", "screws"),
+                         [("no_dilation", False, True), ("dilation_only", True, False), ("dilation_screw", True, True)])
+def test_table1_experiments_run_the_papers_steps(experiment, dilates, screws):
+    """The paper's "No dilation" runs "all steps except for the vessel phantom grasping and
+    dilation", the screw included; "Dilation only" releases after straightening."""
+    env = make_env(Cell(experiment, 0, 8), noise=False)
+    obs, _ = env.reset(seed=0)
+    phases = [p.name for p in make_policy("scripted", env, experiment).plan(obs).phases]  # what Table I runs
+    assert ("dilate" in phases) == dilates and ("grasp" in phases) == dilates
+    assert any(name.startswith("screw_") for name in phases) == screws
+    assert {"tilted_entry", "straighten", "release_shunt"} <= set(phases)
+
+
+def test_experiment_config_keeps_the_tuning_and_refuses_unknown_names():
+    tuned = ScriptedConfig(tilt=0.4, dilate=False)
+    assert experiment_config("dilation_screw", tuned) == ScriptedConfig(tilt=0.4)
+    assert set(EXPERIMENTS) == {"no_dilation", "dilation_only", "dilation_screw"}
+    with pytest.raises(ValueError, match="unknown experiment 'no_screw'.*dilation_only"):
+        experiment_config("no_screw")
 
 
 def test_scripted_no_dilation_small_shunt_succeeds_on_noisy_seeds():
