@@ -47,3 +47,20 @@ def test_a_thrown_shunt_neither_sinks_into_the_cup_nor_is_fired_out(speed):
     overlap, height = _throw_shunt(speed)
     assert overlap < 1.2 * MM, f"the shunt sank {overlap / MM:.2f} mm into the cup wall"
     assert height < 0.0, f"the shunt was fired out: its grip point is {height / MM:.1f} mm above the rim"
+
+
+def test_slide_force_limit_bounds_what_an_arm_can_push():
+    """``ArmSpec.translation_force_limit`` is each slide servo's force range: a setpoint
+    far away gets no more than the limit (a dVRK PSM caps its insertion near 9.9 N)."""
+    from dataclasses import replace
+
+    base = SceneSpec()
+    sim = AVSISim(replace(base, psm2=replace(base.psm2, translation_force_limit=9.9)))
+    m, d = sim.model, sim.data
+    act = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, "psm2_z")
+    np.testing.assert_allclose(m.actuator_forcerange[act], [-9.9, 9.9])
+    default = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, "psm1_z")
+    np.testing.assert_allclose(m.actuator_forcerange[default], [-20.0, 20.0])
+    d.ctrl[act] = d.qpos[m.jnt_qposadr[m.actuator_trnid[act, 0]]] - 0.05  # 5 cm below: kp * 5 cm = 150 N unclamped
+    mujoco.mj_step(m, d)
+    assert d.actuator_force[act] == pytest.approx(-9.9)

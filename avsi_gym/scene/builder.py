@@ -104,9 +104,9 @@ def _arm_xml(arm: ArmSpec) -> str:
 
 def _arm_actuators(arm: ArmSpec) -> str:
     n = arm.name
-    kp_t, kp_r = arm.translation_kp, arm.rotation_kp
+    kp_t, kp_r, f_t = arm.translation_kp, arm.rotation_kp, arm.translation_force_limit
     lines = [
-        f'<position name="{n}_{axis}" joint="{n}_{axis}" kp="{kp_t:g}" dampratio="1" forcerange="-20 20"/>'
+        f'<position name="{n}_{axis}" joint="{n}_{axis}" kp="{kp_t:g}" dampratio="1" forcerange="{-f_t:g} {f_t:g}"/>'
         for axis in ("x", "y", "z")
     ]
     lines += [

@@ -148,6 +148,11 @@ class ArmSpec:
     faults rather than winding up an unbounded tracking error."""
     translation_kp: float = 3000.0
     """Position servo stiffness of the slides, N/m."""
+    translation_force_limit: float = 20.0
+    """Largest force, N, each slide's servo applies (its actuator's force range). With
+    ``max_tracking_error`` it bounds the tip's push: kp * 5 mm = 15 N. A dVRK Classic
+    PSM's controller caps its insertion joint near 9.9 N (sawIntuitiveResearchKit's
+    ``PSM.json``, 0.67 A through a 336.6 rad/m drive), its shaft's lateral force near 22-33 N."""
     rotation_kp: float = 2.0
     """Position servo stiffness of the hinges, N*m/rad."""
 
