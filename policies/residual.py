@@ -29,7 +29,7 @@ from avsi_gym.envs import _docs
 from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT, observation_bounds
 from avsi_gym.envs.reward import RewardWeights, ShapedReward
 from avsi_gym.motion import ARM_ACTION_DIM
-from policies.scripted import ScriptedConfig, ScriptedPolicy, experiment_config
+from policies.scripted import ScriptedConfig, ScriptedPolicy, experiment_config, experiment_of
 
 ARM_ALPHA: tuple[float, ...] = (0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.0)
 """Default ``alpha`` of one arm: translation and rotation may change by 20% of the
@@ -229,7 +229,8 @@ class ResidualWrapper(gym.Wrapper):
     | `sparse_reward`   | the base env's own reward |
 
     `reset` also puts `base_action` (the first scripted action) and `experiment`
-    (`"dilation_screw"` unless the episode is an ablation) in its info.
+    (the Table I experiment the controller runs this episode, see
+    `policies.scripted.EXPERIMENTS`) in its info.
 
     ## Arguments
     | argument          | default  | meaning |
@@ -272,7 +273,6 @@ class ResidualWrapper(gym.Wrapper):
         self.scripted_config = self.scripted.config
         self.ablation_fraction = _ablation_fraction(ablation_fraction, base)
         self._ablation_rng: np.random.Generator | None = None
-        self.experiment = "dilation_screw"
         self.reward_mode = reward
         if isinstance(reward_weights, dict):
             reward_weights = RewardWeights(**reward_weights)
@@ -291,18 +291,17 @@ class ResidualWrapper(gym.Wrapper):
         forces = np.array(self.env.unwrapped.grip_forces()) if self.observe_forces else None
         return residual_observation(obs, self._base_action, forces)
 
-    def _draw_experiment(self, seed: int | None) -> str:
-        """This episode's Table I experiment: ``dilation_screw`` or, with ``ablation_fraction``, an ablation."""
+    def _draw_experiment(self, seed: int | None) -> str | None:
+        """This episode's ablation (one of :data:`ABLATIONS`), or None: the configured controller's episode."""
         if seed is not None or self._ablation_rng is None:
             self._ablation_rng = np.random.default_rng(None if seed is None else [ABLATION_STREAM, seed])
         if self._ablation_rng.uniform() >= self.ablation_fraction:
-            return "dilation_screw"
+            return None
         return ABLATIONS[int(self._ablation_rng.integers(len(ABLATIONS)))]
 
-    def _set_experiment(self, experiment: str) -> None:
-        """Point the controller (and the insertion env's own dilation) at ``experiment``."""
-        self.experiment = experiment
-        config = self.scripted_config if experiment == "dilation_screw" else experiment_config(experiment, self.scripted_config)
+    def _set_ablation(self, ablation: str | None) -> None:
+        """Point the controller (and the insertion env's own dilation) at ``ablation``, or back at the configured run."""
+        config = self.scripted_config if ablation is None else experiment_config(ablation, self.scripted_config)
         self.scripted = ScriptedPolicy.for_env(self.env, config)
         base = self.env.unwrapped
         if base.task == "insertion":
@@ -310,12 +309,13 @@ class ResidualWrapper(gym.Wrapper):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if self.ablation_fraction > 0.0:
-            self._set_experiment(self._draw_experiment(seed))
+            self._set_ablation(self._draw_experiment(seed))
         obs, info = self.env.reset(seed=seed, options=options)
         self.scripted.reset()
         res_obs = self._observe(obs, starting=True)
         self.shaped.reset(self.env.unwrapped)
-        return res_obs, {**info, "base_action": self._base_action.copy(), "experiment": self.experiment}
+        experiment = experiment_of(self.scripted.config)
+        return res_obs, {**info, "base_action": self._base_action.copy(), "experiment": experiment}
 
     def step(self, action):
         res = np.asarray(action, dtype=np.float32)

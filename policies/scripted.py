@@ -69,6 +69,11 @@ def experiment_config(experiment: str, base: ScriptedConfig | None = None) -> Sc
     return replace(base or ScriptedConfig(), dilate=dilate, screw=screw)
 
 
+def experiment_of(config: ScriptedConfig) -> str | None:
+    """The Table I experiment whose ablation ``config`` runs (None: dilate=False, screw=False, none of them)."""
+    return next((name for name, flags in EXPERIMENTS.items() if flags == (config.dilate, config.screw)), None)
+
+
 def _rot_y(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])

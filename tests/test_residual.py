@@ -206,8 +206,8 @@ def test_ablation_episodes_are_table1s_ablations_bit_for_bit_at_zero():
 def test_ablation_draws_follow_the_seed_and_the_fraction():
     env = gym.make("AVSI/InsertionResidual-v0", ablation_fraction=0.4, **ORACLE)
     draw = env.get_wrapper_attr("_draw_experiment")
-    draws = [draw(seed) for seed in range(3000)]
-    assert draws == [draw(seed) for seed in range(3000)]  # a seeded reset always draws the same
+    draws = [draw(seed) or "dilation_screw" for seed in range(3000)]
+    assert draws == [draw(seed) or "dilation_screw" for seed in range(3000)]  # a seeded reset always draws the same
     # The insertion env's own dilation follows the episode's experiment, back and forth.
     for experiment in ("no_dilation", "dilation_screw"):
         _, info = env.reset(seed=draws.index(experiment))
@@ -218,6 +218,7 @@ def test_ablation_draws_follow_the_seed_and_the_fraction():
     unseeded = [draw(None) for _ in range(50)]  # unseeded resets go on drawing from the last seed's stream
     assert len(set(unseeded)) > 1
     assert gym.make("AVSI/InsertionResidual-v0", **ORACLE).reset(seed=0)[1]["experiment"] == "dilation_screw"
+    assert gym.make("AVSI/InsertionResidual-v0", dilate=False, **ORACLE).reset(seed=0)[1]["experiment"] == "no_dilation"
     for kwargs, message in [({"ablation_fraction": 1.5}, r"\[0, 1\]"),
                             ({"ablation_fraction": 0.5, "dilate": False}, "no-dilation ablation already")]:
         with pytest.raises(ValueError, match=message):

@@ -10,7 +10,7 @@ import pytest
 
 import avsi_gym  # noqa: F401
 from eval.trial import Cell, make_env, make_policy, run_episode, run_trial, trial_seed
-from policies.scripted import EXPERIMENTS, ScriptedConfig, ScriptedPolicy, experiment_config
+from policies.scripted import EXPERIMENTS, ScriptedConfig, ScriptedPolicy, experiment_config, experiment_of
 
 
 @pytest.mark.parametrize("od", [8, 14])
@@ -52,6 +52,8 @@ def test_experiment_config_keeps_the_tuning_and_refuses_unknown_names():
     tuned = ScriptedConfig(tilt=0.4, dilate=False)
     assert experiment_config("dilation_screw", tuned) == ScriptedConfig(tilt=0.4)
     assert set(EXPERIMENTS) == {"no_dilation", "dilation_only", "dilation_screw"}
+    assert all(experiment_of(experiment_config(name, tuned)) == name for name in EXPERIMENTS)
+    assert experiment_of(ScriptedConfig(dilate=False, screw=False)) is None
     with pytest.raises(ValueError, match="unknown experiment 'no_screw'.*dilation_only"):
         experiment_config("no_screw")
 
