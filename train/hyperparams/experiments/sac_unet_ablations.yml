@@ -5,7 +5,7 @@
 #   avsi-train residual --env AVSI/InsertionResidual-v0 --algo sac --n-envs 2 --seed 0 \
 #       --hyperparams train/hyperparams/experiments/sac_unet_ablations.yml --out runs/sac_unet_ablations
 # Why: Table I runs a residual under all three experiments, and every residual so far trained on
-# dilation + screw only; sac_unet lost 6 of the scripted controller's no-dilation 8 mm successes.
+# dilation + screw only; sac_unet's no-dilation trials are 1.5-2.0 s slower than the scripted ones.
 
 AVSI/InsertionResidual-v0:
   n_timesteps: !!float 3e4
