@@ -359,6 +359,29 @@ def test_a_stopped_training_run_saves_everything_for_resume(tmp_path, stop):
     assert json.loads((run / "config.json").read_text())["timesteps"] == 100000
 
 
+@pytest.mark.parametrize("stopping", [False, True], ids=["periodic", "final"])
+def test_a_stop_during_a_save_waits_for_the_files_and_is_not_lost(tmp_path, stopping):
+    """Ctrl-C in the middle of ``save_latest`` neither cuts the files short nor vanishes:
+    a periodic save raises it once the model and buffer are in place, the final one drops it."""
+    import os
+
+    from stable_baselines3 import SAC
+
+    model = SAC("MlpPolicy", gym.make("Pendulum-v1"), buffer_size=100, learning_starts=10, seed=0)
+    model.learn(20)
+    save = model.save
+    model.save = lambda path: (os.kill(os.getpid(), signal.SIGINT), save(path))  # Ctrl-C mid-save
+    run = train_residual.Run(tmp_path)
+    if stopping:
+        train_residual.save_latest(model, run, "sac", stopping=True)
+    else:
+        with pytest.raises(KeyboardInterrupt):
+            train_residual.save_latest(model, run, "sac")
+    assert SAC.load(run.model).num_timesteps == 20
+    assert run.replay_buffer.stat().st_size > 0
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+
+
 def test_training_envs_close_after_an_interrupt_inside_step_wait():
     """Ctrl-C between two workers' replies in SubprocVecEnv.step_wait must not hang the exit."""
     import threading

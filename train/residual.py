@@ -353,14 +353,17 @@ class Run:
     tb = property(lambda self: self.root / "tb")
 
 
-def save_latest(model, run: Run, algo: str) -> None:
+def save_latest(model, run: Run, algo: str, stopping: bool = False) -> None:
     """``model.zip`` and (off-policy) ``replay_buffer.pkl``: what ``--resume`` continues from.
 
-    Written to temporary files and renamed, with Ctrl-C ignored meanwhile: a second
-    Ctrl-C (or a ``timeout`` forwarding one) while saving must not leave an empty model
-    in place of the last good one.
+    Written to temporary files and renamed, with Ctrl-C and SIGTERM held meanwhile: one
+    arriving mid-save must not leave an empty model in place of the last good one. A
+    periodic save delivers a held stop once the files are in place (ignoring it would
+    lose the stop: the run would go on); the final save (``stopping``) drops it, as the
+    run is ending anyway.
     """
-    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in STOP_SIGNALS}
+    held: list[int] = []
+    previous = {sig: signal.signal(sig, lambda signum, frame: held.append(signum)) for sig in STOP_SIGNALS}
     try:
         tmp_model = run.model.with_name(run.model.stem + ".tmp.zip")
         model.save(tmp_model)
@@ -374,6 +377,8 @@ def save_latest(model, run: Run, algo: str) -> None:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+    if held and not stopping:
+        signal.raise_signal(held[0])
 
 
 def _stop_on_sigterm(signum: int, frame: Any) -> None:
@@ -689,7 +694,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     finally:
         if model is not None:  # at the end, on Ctrl-C and on errors alike: --resume goes on from here
-            save_latest(model, run, config["algo"])
+            save_latest(model, run, config["algo"], stopping=True)
             write_json(run.config, config)
         if history is not None:
             write_json(run.evaluations, history)
