@@ -335,9 +335,11 @@ def test_a_stopped_training_run_saves_everything_for_resume(tmp_path, stop):
     hyperparams = tiny_hyperparams(tmp_path / "tiny.yml")
     cmd = [sys.executable, "-m", "train.cli", "residual", "--env", "AVSI/DilationResidual-v0", "--n-envs", "1",
            "--timesteps", "100000", "--hyperparams", str(hyperparams), "--out", str(run), "--no-progress"]  # fmt: skip
-    # A new session, so the child's signal dispositions are Python's defaults (not a shell's).
+    # A new session, and SIGINT back to its default: a shell runs background jobs with SIGINT
+    # ignored, and a child would inherit that (Python then installs no KeyboardInterrupt handler).
     proc = subprocess.Popen(cmd, cwd=Path(__file__).parents[1], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, start_new_session=True)  # fmt: skip
+                            text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
     try:
         checkpoint = run / "checkpoints" / "model_100_steps.zip"
         deadline = time.monotonic() + 300
@@ -372,14 +374,19 @@ def test_a_stop_during_a_save_waits_for_the_files_and_is_not_lost(tmp_path, stop
     save = model.save
     model.save = lambda path: (os.kill(os.getpid(), signal.SIGINT), save(path))  # Ctrl-C mid-save
     run = train_residual.Run(tmp_path)
-    if stopping:
-        train_residual.save_latest(model, run, "sac", stopping=True)
-    else:
-        with pytest.raises(KeyboardInterrupt):
-            train_residual.save_latest(model, run, "sac")
+    # Python's Ctrl-C handler, whatever this process inherited (a background job ignores SIGINT).
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        if stopping:
+            train_residual.save_latest(model, run, "sac", stopping=True)
+        else:
+            with pytest.raises(KeyboardInterrupt):
+                train_residual.save_latest(model, run, "sac")
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+    finally:
+        signal.signal(signal.SIGINT, inherited)
     assert SAC.load(run.model).num_timesteps == 20
     assert run.replay_buffer.stat().st_size > 0
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
 
 
 def test_training_envs_close_after_an_interrupt_inside_step_wait():
