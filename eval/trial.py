@@ -9,8 +9,10 @@ from __future__ import annotations
 import zlib
 from dataclasses import asdict, dataclass
 
-EXPERIMENTS = ("no_dilation", "dilation_only", "dilation_screw")
-"""Table I's experiments (``policies.scripted.EXPERIMENTS`` says what each runs)."""
+from policies import scripted
+
+EXPERIMENTS: tuple[str, ...] = tuple(scripted.EXPERIMENTS)
+"""Table I's experiments, in its order (``policies.scripted.EXPERIMENTS`` says what each runs)."""
 
 
 @dataclass(frozen=True)
@@ -72,9 +74,8 @@ def make_policy(policy: str, env, experiment: str):
     runs the same env whatever the policy.
     """
     from policies.loading import load_policy
-    from policies.scripted import experiment_config
 
-    return load_policy(policy, env, experiment_config(experiment))
+    return load_policy(policy, env, scripted.experiment_config(experiment))
 
 
 def make_env(cell: Cell, perception: str = "unet", render_mode: str | None = None, **kwargs):
