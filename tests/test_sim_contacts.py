@@ -64,3 +64,5 @@ def test_slide_force_limit_bounds_what_an_arm_can_push():
     d.ctrl[act] = d.qpos[m.jnt_qposadr[m.actuator_trnid[act, 0]]] - 0.05  # 5 cm below: kp * 5 cm = 150 N unclamped
     mujoco.mj_step(m, d)
     assert d.actuator_force[act] == pytest.approx(-9.9)
+    with pytest.raises(ValueError, match="psm2: translation_force_limit must be positive"):
+        replace(base.psm2, translation_force_limit=0.0)

@@ -156,6 +156,11 @@ class ArmSpec:
     rotation_kp: float = 2.0
     """Position servo stiffness of the hinges, N*m/rad."""
 
+    def __post_init__(self) -> None:
+        # A non-positive limit would compile to an empty force range: an arm that silently cannot move.
+        if not self.translation_force_limit > 0.0:
+            raise ValueError(f"{self.name}: translation_force_limit must be positive (N), got {self.translation_force_limit!r}")
+
 
 @dataclass(frozen=True)
 class CameraSpec:
