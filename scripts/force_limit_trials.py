@@ -19,6 +19,8 @@ from dataclasses import replace
 from multiprocessing import get_context
 from pathlib import Path
 
+from tqdm import tqdm
+
 CELLS = [("dilation_screw", 0, 14), ("dilation_screw", 30, 14), ("dilation_screw", 0, 8), ("dilation_screw", 30, 8)]
 
 
@@ -56,7 +58,7 @@ def main() -> None:
     args = p.parse_args()
     tasks = [(*c, trial_seed(0, Cell(*c), i), args.limit) for c in CELLS for i in range(args.trials)]
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
-        results = list(pool.map(run_one, *zip(*tasks)))
+        results = list(tqdm(pool.map(run_one, *zip(*tasks)), total=len(tasks), desc="trials", unit="trial"))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=1) + "\n")
     for c in CELLS:
