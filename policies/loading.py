@@ -34,7 +34,16 @@ import numpy as np
 
 from avsi_gym.envs.observation import OBS_DIM, ObsView
 from avsi_gym.motion import ARM_ACTION_DIM
-from policies.residual import N_FORCES, compose, default_alpha, expand_residual, residual_alpha, residual_observation
+from policies.residual import (
+    N_FORCES,
+    N_OFFSET_AXES,
+    PathOffsets,
+    compose,
+    default_alpha,
+    expand_residual,
+    residual_alpha,
+    residual_observation,
+)
 from policies.scripted import ScriptedConfig, ScriptedPolicy
 
 SHIPPED_MODELS: dict[str, Path] = {
@@ -164,7 +173,8 @@ class ResidualModelPolicy:
         residual = meta.get("residual", meta)  # best_model.json nests it; config.json too
         observe_forces = bool(residual.get("observe_forces", False))
         action_dims = residual.get("action_dims")
-        n_model = _check_spaces(model, n_env, self.source, observe_forces, action_dims, residual.get("task"))
+        accumulate = bool(residual.get("accumulate", False))
+        n_model = _check_spaces(model, n_env, self.source, observe_forces, action_dims, residual.get("task"), accumulate)
         self.task = residual.get("task") or ("dilation" if n_model == ARM_ACTION_DIM else "insertion")
         if "alpha" not in residual:
             warnings.warn(f"{self.source}: no metadata beside it; assuming the default alpha and task {self.task!r}",
@@ -180,32 +190,51 @@ class ResidualModelPolicy:
         # The table's ablation (config) decides dilate/screw; the rest of the tuning is the training's.
         base_config = replace(ScriptedConfig(**trained), dilate=config.dilate, screw=config.screw) if config else ScriptedConfig(**trained)
         self.scripted = ScriptedPolicy.for_env(env, base_config)
+        self.path = PathOffsets.for_env(env, n_model // ARM_ACTION_DIM) if accumulate else None
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         obs = np.asarray(observation, dtype=np.float64)
         single = obs.ndim == 1
         batch = obs[None] if single else obs
-        base, _ = self.scripted.predict(batch, episode_start=episode_start, deterministic=True)
+        scripted_obs, offsets = batch, None
+        if self.path is not None:
+            self.path.start(_episode_starts(batch, episode_start))
+            scripted_obs, offsets = self.path.nominal(batch), self.path.flat()
+        base, _ = self.scripted.predict(scripted_obs, episode_start=episode_start, deterministic=True)
         base = np.clip(base, -1.0, 1.0).astype(np.float32)
         forces = None
         if self.read_forces is not None:
             if len(batch) != 1:
                 raise ValueError(f"{self.source}: a force-observing residual drives one env, got a batch of {len(batch)}")
             forces = np.array([self.read_forces()])
-        res_obs = residual_observation(batch, base[:, self.dims], forces)
+        res_obs = residual_observation(batch, base[:, self.dims], forces, offsets)
         residual, _ = self.model.predict(res_obs, deterministic=deterministic)
         residual = expand_residual(residual, self.action_dims, self.alpha.size)
         active = np.array([ObsView(o).stage_name in TASK_STAGES[self.task] for o in batch])
+        # Outside its stages the model adds nothing, and an accumulated path offset stays put.
+        residual = np.where(active[:, None], residual, 0.0)
         total = base.copy()
-        total[:, self.dims] = np.where(active[:, None], compose(base[:, self.dims], residual, self.alpha), base[:, self.dims])
+        if self.path is not None:
+            total[:, self.dims] = self.path.compose(base[:, self.dims], residual, self.alpha)
+        else:
+            total[:, self.dims] = compose(base[:, self.dims], residual, self.alpha)
         return (total[0] if single else total), None
 
     def reset(self) -> None:
         self.scripted.reset()
 
 
+def _episode_starts(batch: np.ndarray, episode_start) -> np.ndarray:
+    """Which envs of the batch start an episode: ``episode_start`` where given, else
+    an elapsed time of zero (the scripted controller's own rule)."""
+    if episode_start is not None:
+        return np.asarray(episode_start, dtype=bool).ravel()
+    return np.array([float(ObsView(o).time_fraction[0]) == 0.0 for o in batch])
+
+
 def _check_spaces(model, n_env: int, source: Path, observe_forces: bool = False,
-                  action_dims: list[int] | None = None, task: str | None = None) -> int:  # fmt: skip
+                  action_dims: list[int] | None = None, task: str | None = None,
+                  accumulate: bool = False) -> int:  # fmt: skip
     """The size of the base action the model corrects (7 per arm), after checking
     that it fits a residual on this env. ``action_dims``: a compact residual's
     dimensions (its metadata), None for a residual of whole arms."""
@@ -223,9 +252,11 @@ def _check_spaces(model, n_env: int, source: Path, observe_forces: bool = False,
     if n_model > n_env:
         raise PolicyLoadError(f"{source}: a residual for {n_model} action dimensions cannot drive this env's {n_env}")
     n_forces = N_FORCES if observe_forces else 0
-    expected = (OBS_DIM + n_model + n_forces,)
+    n_offsets = N_OFFSET_AXES * (n_model // ARM_ACTION_DIM) if accumulate else 0
+    expected = (OBS_DIM + n_model + n_forces + n_offsets,)
     if obs.shape != expected:
         forces = f" plus the {n_forces} grip forces" if n_forces else ""
+        forces += f" plus the {n_offsets} path offsets" if n_offsets else ""
         raise PolicyLoadError(
             f"{source}: observation space shape {obs.shape} does not match the residual observation {expected} "
             f"(the {OBS_DIM}-element AVSI observation plus the {n_model}-element scripted action{forces}); "

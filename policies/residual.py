@@ -29,6 +29,7 @@ from avsi_gym.envs import _docs
 from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT, observation_bounds
 from avsi_gym.envs.reward import RewardWeights, ShapedReward
 from avsi_gym.motion import ARM_ACTION_DIM
+from avsi_gym.scene.spec import MM
 from policies.scripted import ScriptedConfig, ScriptedPolicy, experiment_config, experiment_of
 
 ARM_ALPHA: tuple[float, ...] = (0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.0)
@@ -67,6 +68,11 @@ RESIDUAL_BASES: dict[str, str] = {
 
 REWARD_MODES = ("shaped", "sparse")
 
+PATH_OFFSET_LIMIT = 5.0 * MM
+"""With ``accumulate``: how far, m, the residual may move an arm's path from the scripted one."""
+N_OFFSET_AXES = 3
+"""Per driven arm, the path offset a residual with ``accumulate`` sees (world x, y, z, cm)."""
+
 ABLATIONS = ("no_dilation", "dilation_only")
 """Table I's ablations a residual can train on too (``ablation_fraction``), equally likely."""
 ABLATION_STREAM = 0x61626C
@@ -99,11 +105,14 @@ def default_alpha(task: str) -> tuple[float, ...] | None:
     return INSERTION_ALPHA if task == "insertion" else None
 
 
-def residual_observation(obs: np.ndarray, base_action: np.ndarray, forces: np.ndarray | None = None) -> np.ndarray:
+def residual_observation(
+    obs: np.ndarray, base_action: np.ndarray, forces: np.ndarray | None = None, offsets: np.ndarray | None = None
+) -> np.ndarray:
     """What the residual agent sees: the AVSI observation with its points taken
     relative to the fitted rim centre and its lengths in centimetres, followed by
-    the scripted action and, when given, the grip forces (N, see
-    :meth:`avsi_gym.envs.base.AVSIEnv.grip_forces`) over :data:`FORCE_SCALE`. Works on one
+    the scripted action, when given the grip forces (N, see
+    :meth:`avsi_gym.envs.base.AVSIEnv.grip_forces`) over :data:`FORCE_SCALE`, and when
+    given the path offsets (m, :class:`PathOffsets`) in centimetres. Works on one
     observation or a batch (rows)."""
     o = np.array(obs, dtype=np.float64, ndmin=2)
     a0, a1 = OBS_LAYOUT["rim_centre"]
@@ -117,13 +126,15 @@ def residual_observation(obs: np.ndarray, base_action: np.ndarray, forces: np.nd
     parts = [o, np.array(base_action, dtype=np.float64, ndmin=2)]
     if forces is not None:
         parts.append(np.array(forces, dtype=np.float64, ndmin=2) / FORCE_SCALE)
+    if offsets is not None:
+        parts.append(np.array(offsets, dtype=np.float64, ndmin=2) / FEATURE_SCALE)
     out = np.concatenate(parts, axis=1)
     return out[0] if np.ndim(obs) == 1 else out
 
 
-def residual_observation_space(n_action: int, observe_forces: bool = False) -> spaces.Box:
+def residual_observation_space(n_action: int, observe_forces: bool = False, accumulate: bool = False) -> spaces.Box:
     """Bounds of :func:`residual_observation` for an ``n_action``-wide base action,
-    with the grip forces or without."""
+    with the grip forces or without, with the path offsets (``accumulate``) or without."""
     low, high = observation_bounds()
     for name in RELATIVE_FIELDS:  # a difference of two bounded points
         b0, b1 = OBS_LAYOUT[name]
@@ -134,9 +145,78 @@ def residual_observation_space(n_action: int, observe_forces: bool = False) -> s
         high[b0:b1] /= FEATURE_SCALE
     assert low.shape == (OBS_DIM,)
     n_forces = N_FORCES if observe_forces else 0
-    low = np.concatenate([low, -np.ones(n_action), np.zeros(n_forces)])
-    high = np.concatenate([high, np.ones(n_action), np.full(n_forces, FORCE_BOUND)])
+    n_offsets = N_OFFSET_AXES * (n_action // ARM_ACTION_DIM) if accumulate else 0
+    offset_bound = PATH_OFFSET_LIMIT / FEATURE_SCALE
+    low = np.concatenate([low, -np.ones(n_action), np.zeros(n_forces), np.full(n_offsets, -offset_bound)])
+    high = np.concatenate([high, np.ones(n_action), np.full(n_forces, FORCE_BOUND), np.full(n_offsets, offset_bound)])
     return spaces.Box(low, high, dtype=np.float64)
+
+
+class PathOffsets:
+    """A translation residual that moves the scripted path instead of being undone by it.
+
+    The scripted controller steers each arm's tip toward its waypoints from the
+    measured pose, so a per-step residual on a translation only nudges it: once the
+    arm is near a waypoint the controller takes the correction back the next step,
+    and the tip settles at most ``alpha * max_speed * control_dt`` (0.2 mm at the
+    defaults) away from where the baseline puts it. With ``accumulate`` the
+    translation residuals add up into an offset of the path, world frame: the
+    controller is shown each tip at ``p_measured - offset`` (the nominal path) and
+    the arm runs ``offset`` away from it. Each offset stays within
+    :data:`PATH_OFFSET_LIMIT` of the scripted path. Rotations, and the jaws, stay per step.
+
+    Holds one offset per arm per environment of a batch; ``arms`` are the driven
+    arms in action order (7 action entries each, translation first).
+    """
+
+    def __init__(self, arms: Sequence[str], step_m: Sequence[float], limit: float = PATH_OFFSET_LIMIT) -> None:
+        self.arms = tuple(arms)
+        self.step_m = np.asarray(step_m, dtype=np.float64)  # metres per unit translation action, per arm
+        self.limit = float(limit)
+        self.offsets = np.zeros((0, len(self.arms), N_OFFSET_AXES))
+
+    @classmethod
+    def for_env(cls, env: gym.Env, n_arms: int | None = None) -> "PathOffsets":
+        """Offsets for the first ``n_arms`` (default all) of ``env``'s driven arms."""
+        base = env.unwrapped
+        arms = base.active_arms[: n_arms or len(base.active_arms)]
+        specs = {"psm1": base.base_scene.psm1, "psm2": base.base_scene.psm2}
+        return cls(arms, [specs[a].max_speed * base.control_dt for a in arms])
+
+    def start(self, starting: np.ndarray) -> None:
+        """Zero the offsets of the envs starting an episode (``starting``: one bool per env)."""
+        starting = np.asarray(starting, dtype=bool).ravel()
+        if len(self.offsets) != starting.size:
+            self.offsets = np.zeros((starting.size, len(self.arms), N_OFFSET_AXES))
+        self.offsets[starting] = 0.0
+
+    def nominal(self, obs: np.ndarray) -> np.ndarray:
+        """The observation batch (rows) with each driven arm's tip moved back onto the scripted path."""
+        out = np.array(obs, dtype=np.float64, ndmin=2)
+        for k, arm in enumerate(self.arms):
+            a, b = OBS_LAYOUT[f"{arm}_position"]
+            out[:, a:b] -= self.offsets[:, k]
+        return out
+
+    def flat(self) -> np.ndarray:
+        """The offsets, m, one row per env: (x, y, z) of each driven arm."""
+        return self.offsets.reshape(len(self.offsets), -1)
+
+    def compose(self, base: np.ndarray, residual: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+        """The total action batch: :func:`compose` for rotations and jaws; the translation
+        residuals grow the offsets (bounded) and the total carries the step that does so."""
+        base = np.array(base, dtype=np.float32, ndmin=2)
+        scaled = alpha * np.clip(np.array(residual, dtype=np.float32, ndmin=2), -1.0, 1.0)
+        total = compose(base, np.clip(np.array(residual, dtype=np.float32, ndmin=2), -1.0, 1.0), alpha)
+        for k in range(len(self.arms)):
+            t = slice(k * ARM_ACTION_DIM, k * ARM_ACTION_DIM + 3)
+            wanted = self.offsets[:, k] + scaled[:, t] * self.step_m[k]
+            norm = np.linalg.norm(wanted, axis=1, keepdims=True)
+            wanted *= np.minimum(1.0, self.limit / np.maximum(norm, 1e-12))
+            step = (wanted - self.offsets[:, k]) / self.step_m[k]
+            total[:, t] = np.clip(base[:, t] + step, -1.0, 1.0)
+            self.offsets[:, k] += (total[:, t] - base[:, t]) * self.step_m[k]  # what was sent, after the clip
+        return total
 
 
 def active_dims(alpha: np.ndarray) -> np.ndarray:
@@ -183,6 +263,14 @@ class ResidualWrapper(gym.Wrapper):
     task PSM1, which holds the stretched rim, stays scripted (`INSERTION_ALPHA`).
     NaN or infinite residuals raise `ValueError`.
 
+    With `accumulate=True` the translation entries instead move the scripted
+    *path* (`PathOffsets`): the controller is shown each tip at its measured
+    position less the offset the residual has built up, so it does not steer the
+    correction back out, and each arm's offset stays within 5 mm
+    (`PATH_OFFSET_LIMIT`). A per-step residual on a waypoint-following controller
+    moves the tip at most `alpha` x 1 mm from the baseline once the arm nears its
+    waypoint; an accumulated one can move the path by millimetres.
+
     ## Observation space
     `Box(low, high, (38 + n,), float64)`: the base env's observation, its points
     relative to the fitted rim centre and its lengths in centimetres
@@ -195,6 +283,7 @@ class ResidualWrapper(gym.Wrapper):
     | 38-(37+n) | scripted action `a_base` for this observation (all `n` dimensions) | [-1, 1] | `ScriptedPolicy.predict`, clipped to [-1, 1] |
     | 38+n      | `observe_forces` only: force on PSM1's grasp of the rim (0 when not holding; it slips above 7 N) | 10 N | `AVSIEnv.grip_forces` |
     | 39+n      | `observe_forces` only: force on PSM2's grip of the shunt (0 once released) | 10 N | as above |
+    | last 3 per arm | `accumulate` only: each driven arm's path offset (world x, y, z) | cm | `PathOffsets` |
 
     The base observation (in metres there):
     {_docs.OBSERVATION_TABLE}
@@ -243,10 +332,11 @@ class ResidualWrapper(gym.Wrapper):
     | `observe_forces`  | False    | append the two grip forces to the observation |
     | `compact_action`  | False    | act only on the dimensions with `alpha > 0` |
     | `ablation_fraction` | 0.0    | share of episodes that are one of Table I's ablations (above) |
+    | `accumulate`      | False    | translation residuals add up into a path offset (above) |
 
     ## Version history
     * v0: initial release (relative, centimetre observation; slip penalty; PSM1 scripted in insertion).
-      `observe_forces`, `compact_action` and `ablation_fraction` added later, off
+      `observe_forces`, `compact_action`, `ablation_fraction` and `accumulate` added later, off
       by default (the default observation, action and episodes are unchanged).
     """
 
@@ -260,6 +350,7 @@ class ResidualWrapper(gym.Wrapper):
         observe_forces: bool = False,
         compact_action: bool = False,
         ablation_fraction: float = 0.0,
+        accumulate: bool = False,
     ) -> None:
         super().__init__(env)
         if reward not in REWARD_MODES:
@@ -281,15 +372,22 @@ class ResidualWrapper(gym.Wrapper):
         self.observe_forces = bool(observe_forces)
         self.action_dims = active_dims(self.alpha) if compact_action else np.arange(self.n_action)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.action_dims.size,), dtype=np.float32)
-        self.observation_space = residual_observation_space(self.n_action, self.observe_forces)
+        self.accumulate = bool(accumulate)
+        self.path = PathOffsets.for_env(env) if self.accumulate else None
+        self.observation_space = residual_observation_space(self.n_action, self.observe_forces, self.accumulate)
         self._base_action = np.zeros(self.n_action, dtype=np.float32)
 
     def _observe(self, obs: np.ndarray, starting: bool) -> np.ndarray:
         """Ask the controller for this observation's action (once: it is stateful)."""
-        action, _ = self.scripted.predict(obs, episode_start=[starting], deterministic=True)
+        offsets = None
+        scripted_obs = obs
+        if self.path is not None:
+            self.path.start([starting])
+            scripted_obs, offsets = self.path.nominal(obs)[0], self.path.flat()[0]
+        action, _ = self.scripted.predict(scripted_obs, episode_start=[starting], deterministic=True)
         self._base_action = np.clip(action, -1.0, 1.0).astype(np.float32)
         forces = np.array(self.env.unwrapped.grip_forces()) if self.observe_forces else None
-        return residual_observation(obs, self._base_action, forces)
+        return residual_observation(obs, self._base_action, forces, offsets)
 
     def _draw_experiment(self, seed: int | None) -> str | None:
         """This episode's ablation (one of :data:`ABLATIONS`), or None: the configured controller's episode."""
@@ -324,7 +422,8 @@ class ResidualWrapper(gym.Wrapper):
         if not np.isfinite(res).all():
             raise ValueError(f"residual action contains NaN or infinite values at {np.flatnonzero(~np.isfinite(res)).tolist()}")
         base = self._base_action
-        total = compose(base, expand_residual(res, self.action_dims, self.n_action), self.alpha)
+        full = expand_residual(res, self.action_dims, self.n_action)
+        total = self.path.compose(base, full, self.alpha)[0] if self.path is not None else compose(base, full, self.alpha)
         obs, sparse, terminated, truncated, info = self.env.step(total)
         terms = self.shaped.step(self.env.unwrapped, info, terminated).as_dict()
         reward = terms["total"] if self.reward_mode == "shaped" else float(sparse)
@@ -349,6 +448,7 @@ class ResidualWrapper(gym.Wrapper):
             "observe_forces": self.observe_forces,
             "action_dims": self.action_dims.tolist(),
             "ablation_fraction": self.ablation_fraction,
+            "accumulate": self.accumulate,
         }
 
 
@@ -372,6 +472,7 @@ def make_residual_env(
     observe_forces: bool = False,
     compact_action: bool = False,
     ablation_fraction: float = 0.0,
+    accumulate: bool = False,
     **env_kwargs: Any,
 ) -> ResidualWrapper:
     """Entry point of the registered residual ids: ``gym.make(base_id, **env_kwargs)`` wrapped.
@@ -383,7 +484,9 @@ def make_residual_env(
         scripted_config = ScriptedConfig(**scripted_config)
     # The outer gym.make checks the wrapper; checking the base env too would only repeat it.
     env = gym.make(base_id, disable_env_checker=True, **env_kwargs)
-    return ResidualWrapper(env, alpha, scripted_config, reward, reward_weights, observe_forces, compact_action, ablation_fraction)
+    return ResidualWrapper(
+        env, alpha, scripted_config, reward, reward_weights, observe_forces, compact_action, ablation_fraction, accumulate
+    )
 
 
 def zero_output_layer(model) -> None:
@@ -431,5 +534,6 @@ __all__ = [
     "expand_residual",
     "make_residual_env",
     "residual_alpha",
+    "PathOffsets",
     "zero_output_layer",
 ]

@@ -15,13 +15,22 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 import avsi_gym
 from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT
 from avsi_gym.envs.reward import RewardWeights
 from eval.trial import make_policy, run_episode
 from policies.loading import SHIPPED_MODELS, PolicyLoadError, load_policy
-from policies.residual import ARM_ALPHA, INSERTION_ALPHA, compose, residual_alpha, residual_observation
+from policies.residual import (
+    ARM_ALPHA,
+    INSERTION_ALPHA,
+    PATH_OFFSET_LIMIT,
+    PathOffsets,
+    compose,
+    residual_alpha,
+    residual_observation,
+)
 from policies.scripted import ScriptedConfig, ScriptedPolicy, experiment_config
 from train import residual as train_residual
 
@@ -226,6 +235,65 @@ def test_ablation_draws_follow_the_seed_and_the_fraction():
     with pytest.raises(ValueError, match="dilation stage has no ablation"):
         gym.make("AVSI/DilationResidual-v0", ablation_fraction=0.5, **ORACLE)
     env.close()
+
+
+def _tip_after_a_push(accumulate: bool, push: float, steps: int = 30) -> np.ndarray:
+    """PSM1's tip (m, relative to the rim centre) after ``steps`` steps of ``push`` on its z
+    residual and as many of none, on the Dilation residual (alpha 0.2 on z)."""
+    alpha = np.zeros(7, np.float32)
+    alpha[2] = 0.2
+    env = gym.make("AVSI/DilationResidual-v0", alpha=alpha, compact_action=True, accumulate=accumulate, **ORACLE)
+    obs, _ = env.reset(seed=SEED)
+    for k in range(2 * steps):
+        obs, *_ = env.step(np.array([push if k < steps else 0.0], np.float32))
+    env.close()
+    a, b = OBS_LAYOUT["psm1_position"]
+    return obs[a:b] * 0.01
+
+
+def test_accumulated_residual_is_the_baseline_at_zero_and_moves_the_path(baseline):
+    env = gym.make("AVSI/DilationResidual-v0", accumulate=True, **ORACLE)
+    assert env.observation_space.shape == (OBS_DIM + 7 + 3,)
+    observations, infos, _ = residual_episode(env, SEED, lambda obs: np.zeros(7, np.float32))
+    b_obs, b_infos, b_actions = baseline
+    assert len(observations) == len(b_obs)
+    for a, b in zip(b_obs, observations):
+        np.testing.assert_array_equal(residual_observation(a, b[OBS_DIM:-3], offsets=np.zeros(3)), b)
+    for bi, ri, action in zip(b_infos, infos, b_actions):
+        assert {k: ri[k] for k in bi} == bi
+        np.testing.assert_array_equal(ri["total_action"], action)
+    assert env.get_wrapper_attr("residual_config")()["accumulate"] is True
+    env.close()
+    # 30 steps of +1 on z at alpha 0.2 ask for 6 mm: the path offset takes 5 (its limit) and
+    # keeps it once the residual stops; the controller takes a per-step push back.
+    still = _tip_after_a_push(False, 0.0)
+    np.testing.assert_array_equal(_tip_after_a_push(True, 0.0), still)
+    moved = _tip_after_a_push(True, 1.0) - still
+    nudged = _tip_after_a_push(False, 1.0) - still
+    assert moved[2] == pytest.approx(PATH_OFFSET_LIMIT, abs=0.3e-3) and np.abs(moved[:2]).max() < 0.3e-3
+    assert np.abs(nudged).max() < 0.5e-3
+
+
+def test_path_offsets_stay_within_their_limit_and_restart_per_env():
+    path = PathOffsets(("psm1", "psm2"), [1e-3, 1e-3], limit=2e-3)
+    path.start([True, True])
+    alpha = np.full(14, 0.5, np.float32)
+    push = np.zeros((2, 14), np.float32)
+    push[:, [0, 3]] = 1.0  # PSM1 +x, 0.5 mm a step, and a rotation
+    for _ in range(6):
+        total = path.compose(np.zeros((2, 14), np.float32), push, alpha)
+    np.testing.assert_allclose(path.flat()[:, 0], [2e-3, 2e-3])  # 3 mm asked, 2 mm allowed
+    assert np.all(total[:, 0] == 0.0) and np.all(total[:, 3] == 0.5)  # at the limit: no more x; rotations per step
+    obs = np.zeros((2, OBS_DIM))
+    a, _ = OBS_LAYOUT["psm1_position"]
+    assert path.nominal(obs)[0, a] == pytest.approx(-2e-3)
+    path.start([False, True])
+    np.testing.assert_allclose(path.flat()[:, 0], [2e-3, 0.0])
+    # A base action already at the speed limit leaves no room: the offset records what was sent.
+    full = np.zeros((2, 14), np.float32)
+    full[:, 0] = 1.0
+    path.compose(full, push, alpha)
+    np.testing.assert_allclose(path.flat()[:, 0], [2e-3, 0.0])
 
 
 def test_residual_observation_is_relative_to_the_rim_in_centimetres():
@@ -456,6 +524,40 @@ def test_force_observing_compact_model_loads_and_is_the_baseline_at_zero(tmp_pat
         load_policy(path, env)
     path.with_suffix(".json").write_text(json.dumps({**meta, "residual": {**meta["residual"], "action_dims": [0, 1]}}))
     with pytest.raises(PolicyLoadError, match=r"force\.zip.*action_dims"):
+        load_policy(path, env)
+
+
+def test_accumulating_model_loads_replays_its_path_offsets_and_is_refused_with_wrong_metadata(tmp_path):
+    alpha = np.zeros(7, np.float32)
+    alpha[2] = 0.2
+    kwargs = {"alpha": alpha, "compact_action": True, "accumulate": True, **ORACLE}
+    residual = gym.make("AVSI/DilationResidual-v0", **kwargs)
+    hp = train_residual.load_hyperparams("sac", "AVSI/DilationResidual-v0")
+    hp.algo_kwargs.update(buffer_size=100, policy_kwargs="dict(net_arch=[16])")
+    model = train_residual.create_model("sac", residual, hp, seed=0)
+    path = tmp_path / "offset.zip"
+    model.save(path)
+    meta = {"algo": "sac", "residual": residual.get_wrapper_attr("residual_config")()}
+    path.with_suffix(".json").write_text(json.dumps(meta))
+    env = gym.make("AVSI/Dilation-v0", **ORACLE)
+    scripted = run_episode(env, make_policy("scripted", env, "dilation_screw"), seed=SEED)
+    assert run_episode(env, make_policy(str(path), env, "dilation_screw"), seed=SEED) == scripted
+    # A model that pushes z up: the loaded policy builds the same path offset as the wrapper.
+    with torch.no_grad():
+        model.actor.mu.bias.fill_(1.0)
+    model.save(path)
+    steps = 20
+    obs, _ = residual.reset(seed=SEED)
+    policy = load_policy(path, env)
+    plain, _ = env.reset(seed=SEED)
+    for k in range(steps):
+        obs, *_, info = residual.step(model.predict(obs, deterministic=True)[0])
+        action, _ = policy.predict(plain, episode_start=[k == 0])
+        np.testing.assert_array_equal(action, info["total_action"])
+        plain, *_ = env.step(action)
+    np.testing.assert_allclose(policy.path.flat()[0, 2], steps * np.tanh(1.0) * 0.2 * 1e-3, rtol=1e-5)
+    path.with_suffix(".json").write_text(json.dumps({**meta, "residual": {**meta["residual"], "accumulate": False}}))
+    with pytest.raises(PolicyLoadError, match=r"offset\.zip.*observation space"):
         load_policy(path, env)
 
 
