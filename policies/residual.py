@@ -492,7 +492,7 @@ def make_residual_env(
 def zero_output_layer(model) -> None:
     """Zero the last layer of an SB3 SAC/TD3/PPO actor, so its deterministic action is 0.
 
-    SAC: ``actor.mu`` (tanh of a zero mean is 0). TD3: the last Linear of ``actor.mu``
+    SAC: ``actor.mu`` (tanh of a zero mean is 0; with gSDE, its Linear). TD3: the last Linear of ``actor.mu``
     and of ``actor_target``. PPO: ``policy.action_net`` (a zero Gaussian mean).
     """
     import torch
@@ -502,8 +502,8 @@ def zero_output_layer(model) -> None:
         layers = [policy.action_net]
     elif hasattr(policy, "actor_target"):  # TD3 / DDPG: mu is Linear ... Linear, Tanh
         layers = [_last_linear(policy.actor.mu), _last_linear(policy.actor_target.mu)]
-    elif hasattr(policy, "actor") and isinstance(getattr(policy.actor, "mu", None), torch.nn.Linear):  # SAC
-        layers = [policy.actor.mu]
+    elif hasattr(policy, "actor") and isinstance(getattr(policy.actor, "mu", None), torch.nn.Module):
+        layers = [_last_linear(policy.actor.mu)]  # SAC: mu, or with gSDE mu then a Hardtanh
     else:
         raise TypeError(f"do not know the output layer of {type(policy).__name__}")
     with torch.no_grad():

@@ -605,7 +605,9 @@ def test_recorded_experiment_hyperparameters_build_their_env_and_model(path):
     env = gym.make("AVSI/InsertionResidual-v0", **hp.env_kwargs)
     assert env.unwrapped.grid_fraction == hp.env_kwargs.get("grid_fraction", 0.0)
     hp.algo_kwargs["buffer_size"] = 100
-    train_residual.create_model("sac", env, hp, seed=0)
+    model = train_residual.create_model("sac", env, hp, seed=0)
+    obs = np.stack([env.observation_space.sample() for _ in range(4)])
+    assert not model.predict(obs, deterministic=True)[0].any()  # a fresh model is the baseline, with gSDE too
 
 
 def test_the_shipped_residual_loads_with_its_training_metadata():
