@@ -1,0 +1,96 @@
+"""Scripted Table I trials of a variant: both arms' slide force limit, or PSM1's give during the straightening.
+
+    MUJOCO_GL=egl python scripts/scripted_variant_trials.py --limit 10 --trials 20 --out docs/force-limit/limit10.json
+    MUJOCO_GL=egl python scripts/scripted_variant_trials.py --relax-fraction 0.55 --trials 30 \\
+        --cells 0/14,15/14,30/14,30/8 --out docs/scripted-variants/relax055.json
+
+Runs the first ``--trials`` seeds of Table I (``--seed 0``'s trial seeds) of dilation + screw
+cells with the U-Net perception, and prints each cell's outcomes and the mean peak grip loads;
+compare trial by trial with the scripted rows of ``docs/table1-residual/table1.json`` (the
+defaults: 20 N, relax fraction 0.35). The questions it answers: does a dVRK's weaker push (its
+PSM caps insertion near 9.9 N) change the simulated trials (``--limit``)? How much of the 14 mm
+failures would PSM1 giving back more of its pull while PSM2 straightens remove (``--relax-fraction``)?
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from multiprocessing import get_context
+from pathlib import Path
+
+from tqdm import tqdm
+
+DEFAULT_CELLS = "0/14,30/14,0/8,30/8"
+
+
+def run_one(experiment: str, angle: float, od: float, seed: int, limit: float | None, relax: float | None) -> dict:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from avsi_gym.scene.spec import SceneSpec
+    from eval.trial import Cell, make_env, make_policy, run_episode
+
+    scene = SceneSpec()
+    if limit is not None:
+        scene = replace(scene, psm1=replace(scene.psm1, translation_force_limit=limit),
+                        psm2=replace(scene.psm2, translation_force_limit=limit))  # fmt: skip
+    cell = Cell(experiment, angle, od)
+    env = make_env(cell, "unet", scene=scene)
+    policy = make_policy("scripted", env, experiment)
+    if relax is not None:
+        policy.config = replace(policy.config, relax_fraction=relax)
+    peak = [0.0, 0.0]
+
+    def track_peaks(e) -> None:
+        peak[:] = [max(p, f) for p, f in zip(peak, e.unwrapped.grip_forces())]
+
+    try:
+        info, _ = run_episode(env, policy, seed, on_step=track_peaks)
+    finally:
+        env.close()
+    return {"cell": cell.key, "seed": seed, "limit_n": limit, "relax_fraction": policy.config.relax_fraction,
+            "outcome": "ok" if info["is_success"] else info["failure_mode"], "trial_time_s": float(info["trial_time_s"]),
+            "peak_psm1_n": peak[0], "peak_psm2_n": peak[1]}  # fmt: skip
+
+
+def parse_cells(text: str) -> list[tuple[str, float, float]]:
+    """``"0/14,30/8"`` -> dilation + screw cells (angle deg / shunt OD mm)."""
+    cells = []
+    for item in text.split(","):
+        angle, od = item.strip().split("/")
+        cells.append(("dilation_screw", float(angle), float(od)))
+    return cells
+
+
+def main() -> None:
+    from eval.trial import Cell, trial_seed
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--limit", type=float, default=None, help="slide force limit of both arms, N (default scene: 20)")
+    p.add_argument("--relax-fraction", type=float, default=None,
+                   help="share of PSM1's pull it gives back while PSM2 straightens (ScriptedConfig.relax_fraction, default 0.35)")  # fmt: skip
+    p.add_argument("--cells", default=DEFAULT_CELLS, help=f"dilation + screw cells, angle/OD (default {DEFAULT_CELLS})")
+    p.add_argument("--trials", type=int, default=20)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args()
+    if args.limit is None and args.relax_fraction is None:
+        p.error("give --limit or --relax-fraction (or both): the default variant is Table I's scripted row")
+    cells = parse_cells(args.cells)
+    tasks = [(*c, trial_seed(0, Cell(*c), i), args.limit, args.relax_fraction) for c in cells for i in range(args.trials)]
+    with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
+        results = list(tqdm(pool.map(run_one, *zip(*tasks)), total=len(tasks), desc="trials", unit="trial"))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=1) + "\n")
+    for c in cells:
+        rows = [r for r in results if r["cell"] == Cell(*c).key]
+        counts = {k: sum(r["outcome"] == k for r in rows) for k in ("ok", "D", "S")}
+        mean = lambda key: sum(r[key] for r in rows) / len(rows)  # noqa: E731
+        print(f"{Cell(*c).key}: {counts}, mean time {mean('trial_time_s'):.1f} s, "
+              f"mean peak grip load PSM1 {mean('peak_psm1_n'):.1f} N, PSM2 {mean('peak_psm2_n'):.1f} N")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
