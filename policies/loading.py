@@ -222,6 +222,8 @@ class ResidualModelPolicy:
 
     def reset(self) -> None:
         self.scripted.reset()
+        if self.path is not None:
+            self.path.clear()
 
 
 def _episode_starts(batch: np.ndarray, episode_start) -> np.ndarray:

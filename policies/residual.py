@@ -190,6 +190,10 @@ class PathOffsets:
             self.offsets = np.zeros((starting.size, len(self.arms), N_OFFSET_AXES))
         self.offsets[starting] = 0.0
 
+    def clear(self) -> None:
+        """Forget every env's offset (the next :meth:`start` sizes the batch anew)."""
+        self.offsets = np.zeros((0, len(self.arms), N_OFFSET_AXES))
+
     def nominal(self, obs: np.ndarray) -> np.ndarray:
         """The observation batch (rows) with each driven arm's tip moved back onto the scripted path."""
         out = np.array(obs, dtype=np.float64, ndmin=2)
@@ -200,7 +204,7 @@ class PathOffsets:
 
     def flat(self) -> np.ndarray:
         """The offsets, m, one row per env: (x, y, z) of each driven arm."""
-        return self.offsets.reshape(len(self.offsets), -1)
+        return self.offsets.reshape(len(self.offsets), len(self.arms) * N_OFFSET_AXES)
 
     def compose(self, base: np.ndarray, residual: np.ndarray, alpha: np.ndarray) -> np.ndarray:
         """The total action batch: :func:`compose` for rotations and jaws; the translation

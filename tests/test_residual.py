@@ -556,6 +556,8 @@ def test_accumulating_model_loads_replays_its_path_offsets_and_is_refused_with_w
         np.testing.assert_array_equal(action, info["total_action"])
         plain, *_ = env.step(action)
     np.testing.assert_allclose(policy.path.flat()[0, 2], steps * np.tanh(1.0) * 0.2 * 1e-3, rtol=1e-5)
+    policy.reset()
+    assert policy.path.flat().size == 0  # a reset policy starts its next episode on the scripted path
     path.with_suffix(".json").write_text(json.dumps({**meta, "residual": {**meta["residual"], "accumulate": False}}))
     with pytest.raises(PolicyLoadError, match=r"offset\.zip.*observation space"):
         load_policy(path, env)
