@@ -44,7 +44,7 @@ from policies.residual import (
     residual_alpha,
     residual_observation,
 )
-from policies.scripted import ScriptedConfig, ScriptedPolicy
+from policies.scripted import ScriptedConfig, ScriptedPolicy, episode_starts
 
 SHIPPED_MODELS: dict[str, Path] = {
     "residual": Path(__file__).with_name("weights") / "residual_insertion_sac.zip",
@@ -198,7 +198,7 @@ class ResidualModelPolicy:
         batch = obs[None] if single else obs
         scripted_obs, offsets = batch, None
         if self.path is not None:
-            self.path.start(_episode_starts(batch, episode_start))
+            self.path.start(episode_starts(batch, episode_start))
             scripted_obs, offsets = self.path.nominal(batch), self.path.flat()
         base, _ = self.scripted.predict(scripted_obs, episode_start=episode_start, deterministic=True)
         base = np.clip(base, -1.0, 1.0).astype(np.float32)
@@ -224,14 +224,6 @@ class ResidualModelPolicy:
         self.scripted.reset()
         if self.path is not None:
             self.path.clear()
-
-
-def _episode_starts(batch: np.ndarray, episode_start) -> np.ndarray:
-    """Which envs of the batch start an episode: ``episode_start`` where given, else
-    an elapsed time of zero (the scripted controller's own rule)."""
-    if episode_start is not None:
-        return np.asarray(episode_start, dtype=bool).ravel()
-    return np.array([float(ObsView(o).time_fraction[0]) == 0.0 for o in batch])
 
 
 def _check_spaces(model, n_env: int, source: Path, observe_forces: bool = False,

@@ -180,8 +180,7 @@ class PathOffsets:
         """Offsets for the first ``n_arms`` (default all) of ``env``'s driven arms."""
         base = env.unwrapped
         arms = base.active_arms[: n_arms or len(base.active_arms)]
-        specs = {"psm1": base.base_scene.psm1, "psm2": base.base_scene.psm2}
-        return cls(arms, [specs[a].max_speed * base.control_dt for a in arms])
+        return cls(arms, [getattr(base.base_scene, a).max_speed * base.control_dt for a in arms])
 
     def start(self, starting: np.ndarray) -> None:
         """Zero the offsets of the envs starting an episode (``starting``: one bool per env)."""
@@ -210,8 +209,9 @@ class PathOffsets:
         """The total action batch: :func:`compose` for rotations and jaws; the translation
         residuals grow the offsets (bounded) and the total carries the step that does so."""
         base = np.array(base, dtype=np.float32, ndmin=2)
-        scaled = alpha * np.clip(np.array(residual, dtype=np.float32, ndmin=2), -1.0, 1.0)
-        total = compose(base, np.clip(np.array(residual, dtype=np.float32, ndmin=2), -1.0, 1.0), alpha)
+        residual = np.array(residual, dtype=np.float32, ndmin=2)
+        scaled = alpha * np.clip(residual, -1.0, 1.0)
+        total = compose(base, residual, alpha)
         for k in range(len(self.arms)):
             t = slice(k * ARM_ACTION_DIM, k * ARM_ACTION_DIM + 3)
             wanted = self.offsets[:, k] + scaled[:, t] * self.step_m[k]

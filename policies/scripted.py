@@ -74,6 +74,14 @@ def experiment_of(config: ScriptedConfig) -> str | None:
     return next((name for name, flags in EXPERIMENTS.items() if flags == (config.dilate, config.screw)), None)
 
 
+def episode_starts(batch: np.ndarray, episode_start=None) -> np.ndarray:
+    """Which observations of ``batch`` (rows) start an episode: ``episode_start`` where
+    given (SB3's per-env flags), else those whose elapsed time is zero."""
+    if episode_start is not None:
+        return np.asarray(episode_start, dtype=bool).ravel()[: len(batch)]
+    return np.array([float(ObsView(o).time_fraction[0]) == 0.0 for o in batch])
+
+
 def _rot_y(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
@@ -197,15 +205,13 @@ class ScriptedPolicy:
         batch = obs[None] if single else obs
         if len(self._sequencers) != len(batch):
             self._sequencers = [None] * len(batch)
-        actions = [self._act(i, o, None if episode_start is None else bool(np.ravel(episode_start)[i]))
-                   for i, o in enumerate(batch)]
+        starting = episode_starts(batch, episode_start)
+        actions = [self._act(i, o, bool(starting[i])) for i, o in enumerate(batch)]
         out = np.stack(actions).astype(np.float32)
         return (out[0] if single else out), None
 
-    def _act(self, i: int, obs: np.ndarray, starting: bool | None) -> np.ndarray:
+    def _act(self, i: int, obs: np.ndarray, starting: bool) -> np.ndarray:
         view = ObsView(obs)
-        if starting is None:
-            starting = float(view.time_fraction[0]) == 0.0
         if starting or self._sequencers[i] is None:
             self._sequencers[i] = self.plan(obs)
         poses = {n: view.pose(n) for n in ("psm1", "psm2")}

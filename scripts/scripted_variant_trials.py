@@ -2,7 +2,7 @@
 
     MUJOCO_GL=egl python scripts/scripted_variant_trials.py --limit 10 --trials 20 --out docs/force-limit/limit10.json
     MUJOCO_GL=egl python scripts/scripted_variant_trials.py --relax-fraction 0.55 --trials 30 \\
-        --cells 0/14,15/14,30/14,30/8 --out docs/scripted-variants/relax055.json
+        --cells 0/8,0/14,15/8,15/14,30/8,30/14 --out docs/scripted-variants/relax055.json
 
 Runs the first ``--trials`` seeds of Table I (``--seed 0``'s trial seeds) of dilation + screw
 cells with the U-Net perception, and prints each cell's outcomes and the mean peak grip loads;
@@ -30,7 +30,8 @@ DEFAULT_CELLS = "0/14,30/14,0/8,30/8"
 def run_one(experiment: str, angle: float, od: float, seed: int, limit: float | None, relax: float | None) -> dict:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from avsi_gym.scene.spec import SceneSpec
-    from eval.trial import Cell, make_env, make_policy, run_episode
+    from eval.trial import Cell, make_env, run_episode
+    from policies.scripted import ScriptedPolicy, experiment_config
 
     scene = SceneSpec()
     if limit is not None:
@@ -38,9 +39,10 @@ def run_one(experiment: str, angle: float, od: float, seed: int, limit: float | 
                         psm2=replace(scene.psm2, translation_force_limit=limit))  # fmt: skip
     cell = Cell(experiment, angle, od)
     env = make_env(cell, "unet", scene=scene)
-    policy = make_policy("scripted", env, experiment)
+    config = experiment_config(experiment)
     if relax is not None:
-        policy.config = replace(policy.config, relax_fraction=relax)
+        config = replace(config, relax_fraction=relax)
+    policy = ScriptedPolicy.for_env(env, config)
     peak = [0.0, 0.0]
 
     def track_peaks(e) -> None:
@@ -59,9 +61,19 @@ def parse_cells(text: str) -> list[tuple[str, float, float]]:
     """``"0/14,30/8"`` -> dilation + screw cells (angle deg / shunt OD mm)."""
     cells = []
     for item in text.split(","):
-        angle, od = item.strip().split("/")
-        cells.append(("dilation_screw", float(angle), float(od)))
+        try:
+            angle, od = (float(v) for v in item.strip().split("/"))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"cell {item.strip()!r} is not ANGLE/OD, e.g. 30/14 (deg / mm)") from None
+        cells.append(("dilation_screw", angle, od))
     return cells
+
+
+def fraction(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must lie in [0, 1], got {value}")
+    return value
 
 
 def main() -> None:
@@ -69,16 +81,16 @@ def main() -> None:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--limit", type=float, default=None, help="slide force limit of both arms, N (default scene: 20)")
-    p.add_argument("--relax-fraction", type=float, default=None,
+    p.add_argument("--relax-fraction", type=fraction, default=None,
                    help="share of PSM1's pull it gives back while PSM2 straightens (ScriptedConfig.relax_fraction, default 0.35)")  # fmt: skip
-    p.add_argument("--cells", default=DEFAULT_CELLS, help=f"dilation + screw cells, angle/OD (default {DEFAULT_CELLS})")
+    p.add_argument("--cells", type=parse_cells, default=parse_cells(DEFAULT_CELLS), help=f"dilation + screw cells, angle/OD (default {DEFAULT_CELLS})")
     p.add_argument("--trials", type=int, default=20)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args()
     if args.limit is None and args.relax_fraction is None:
         p.error("give --limit or --relax-fraction (or both): the default variant is Table I's scripted row")
-    cells = parse_cells(args.cells)
+    cells = args.cells
     tasks = [(*c, trial_seed(0, Cell(*c), i), args.limit, args.relax_fraction) for c in cells for i in range(args.trials)]
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
         results = list(tqdm(pool.map(run_one, *zip(*tasks)), total=len(tasks), desc="trials", unit="trial"))
