@@ -50,6 +50,9 @@ SHIPPED_MODELS: dict[str, Path] = {
     "residual": Path(__file__).with_name("weights") / "residual_insertion_sac.zip",
 }
 """Names of the models shipped with the package -> their files."""
+DEMO_PREFIX = "demo:"
+"""``demo:NAME`` is the hand-written residual NAME of ``policies.demonstrations`` (e.g.
+``demo:slack_while_straightening``), run like a trained model."""
 
 TASK_STAGES: dict[str, tuple[str, ...]] = {
     "dilation": ("dilation",),
@@ -68,12 +71,21 @@ def load_policy(path_or_name: str | Path, env: gym.Env, config: ScriptedConfig |
 
     ``"scripted"``: :class:`ScriptedPolicy` with ``config``. A name in
     :data:`SHIPPED_MODELS` or a path to an SB3 ``.zip``: :class:`ResidualModelPolicy`
-    on top of the scripted controller with ``config`` (the table's ablations).
+    on top of the scripted controller with ``config`` (the table's ablations);
+    ``"demo:NAME"`` (:data:`DEMO_PREFIX`): the same with a hand-written residual.
     Raises ``FileNotFoundError`` (missing file) or :class:`PolicyLoadError` (not a
     readable SB3 model, unknown algorithm, spaces that do not fit ``env``).
     """
     if str(path_or_name) == "scripted":
         return ScriptedPolicy.for_env(env, config)
+    if str(path_or_name).startswith(DEMO_PREFIX):
+        from policies.demonstrations import demonstration_policy
+
+        try:
+            rule, meta = demonstration_policy(str(path_or_name)[len(DEMO_PREFIX) :])
+        except ValueError as exc:
+            raise PolicyLoadError(f"{path_or_name}: {exc}") from None
+        return ResidualModelPolicy(rule, env, meta, config, source=str(path_or_name))
     path = _resolve(path_or_name)
     meta = read_metadata(path)
     model = _load_model(path, meta.get("algo"))
@@ -93,7 +105,7 @@ def _resolve(path_or_name: str | Path) -> Path:
         return path
     path = Path(name)
     if not path.is_file():
-        known = ", ".join(["scripted", *SHIPPED_MODELS])
+        known = ", ".join(["scripted", *SHIPPED_MODELS, f"{DEMO_PREFIX}NAME"])
         raise FileNotFoundError(f"policy file not found: {path} (nor is it a known name: {known})")
     return path
 

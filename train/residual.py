@@ -17,7 +17,11 @@ What a run does, in order (one function each, below):
 4. warm-up (SAC/TD3): ``learning_starts`` baseline transitions (residual 0) into the
    replay buffer (where SB3 would take uniform random actions), then
    ``critic_warmup_steps`` gradient steps with the actor frozen, so the critic knows
-   the baseline before the actor moves;
+   the baseline before the actor moves. With a ``demo_policy`` (a rule of
+   ``policies.demonstrations``) a share ``demo_fraction`` of those episodes is the
+   rule's, and ``bc_steps`` steps of behaviour cloning pre-train the actor on it
+   before the critic's warm-up (which then learns the pre-trained actor's values);
+   ``bc_steps_per_rollout`` goes on cloning between the RL updates (``DemonstrationPull``);
 5. learning, with a progress bar, TensorBoard (``runs/NAME/tb``), checkpoints, and every
    ``eval_freq`` steps the residual (deterministic) and the scripted baseline on the same
    held-out seeds ``EVAL_SEED_BASE + i`` (never a training seed): both success rates go to
@@ -66,7 +70,8 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 EVAL_SEED_BASE = 10_000_000
 """Held-out evaluation seeds are ``EVAL_SEED_BASE + i``; training seeds stay below it."""
 AVSI_SECTION = "avsi-train"
-AVSI_DEFAULTS: dict[str, Any] = {"critic_warmup_steps": 0, "eval_freq": 10_000, "eval_episodes": 20, "checkpoint_freq": 20_000}
+AVSI_DEFAULTS: dict[str, Any] = {"critic_warmup_steps": 0, "eval_freq": 10_000, "eval_episodes": 20, "checkpoint_freq": 20_000,
+                                 "demo_policy": None, "demo_fraction": 0.5, "bc_steps": 0, "bc_steps_per_rollout": 0}
 ZOO_KEYS = ("n_timesteps", "n_envs", "policy", "env_kwargs", "callback", "noise_type", "noise_std", "normalize")
 """Keys of an RL Zoo env block that are not SB3 constructor arguments."""
 
@@ -214,22 +219,96 @@ class ZeroResidualInit(BaseCallback):
         return True
 
 
-def collect_baseline(model, env, n_steps: int) -> int:
-    """Put ``n_steps`` transitions of the scripted baseline (residual 0) in the replay buffer."""
+def collect_warmup(model, env, n_steps: int, demo=None, demo_fraction: float = 0.0, seed: int = 0) -> dict[str, Any]:
+    """Put ``n_steps`` warm-up transitions in the replay buffer: the scripted baseline's
+    (residual 0), or, for a share ``demo_fraction`` of the episodes (drawn per episode
+    from ``seed``), those of the demonstration ``demo`` (see ``policies.demonstrations``).
+
+    Returns ``steps`` (collected), ``demo_episodes``, ``episodes`` and ``observations``
+    (every warm-up observation, rows), which :func:`pretrain_actor` labels with ``demo``.
+    """
+    rng = np.random.default_rng([seed, 0xDE30])
     obs = env.reset()
     zero = np.zeros((env.num_envs, *env.action_space.shape), dtype=np.float32)
-    collected = 0
+    by_demo = rng.uniform(size=env.num_envs) < demo_fraction if demo is not None else np.zeros(env.num_envs, bool)
+    observations, collected, episodes, demo_episodes = [], 0, 0, 0
     while collected < n_steps:
-        next_obs, rewards, dones, infos = env.step(zero)
+        action = zero.copy()
+        if by_demo.any():
+            action[by_demo] = demo.predict(obs[by_demo])[0]
+        next_obs, rewards, dones, infos = env.step(action)
         # VecEnvs reset finished envs at once; the transition's true end is in the info.
         real_next = next_obs.copy()
         for i, done in enumerate(dones):
             if done and infos[i].get("terminal_observation") is not None:
                 real_next[i] = infos[i]["terminal_observation"]
-        model.replay_buffer.add(obs, real_next, zero, rewards, dones, infos)
+        model.replay_buffer.add(obs, real_next, action, rewards, dones, infos)
+        observations.append(obs)
+        episodes += int(dones.sum())
+        demo_episodes += int((dones & by_demo).sum())
+        if demo is not None and dones.any():
+            by_demo[dones] = rng.uniform(size=int(dones.sum())) < demo_fraction
         obs = next_obs
         collected += env.num_envs
-    return collected
+    return {"steps": collected, "episodes": episodes, "demo_episodes": demo_episodes,
+            "observations": np.concatenate(observations) if observations else np.zeros((0, *env.observation_space.shape))}  # fmt: skip
+
+
+def pretrain_actor(model, observations: np.ndarray, demo, gradient_steps: int, batch_size: int, seed: int = 0,
+                   sync_target: bool = True) -> float:  # fmt: skip
+    """Behaviour cloning: ``gradient_steps`` steps of the SAC/TD3 actor's deterministic
+    action toward ``demo``'s on ``observations`` (mean squared error, the actor's own
+    optimiser). The demonstration is a rule, so every warm-up observation, the
+    baseline's episodes' too, gets its label. ``sync_target``: TD3's target actor
+    is set to the result. Returns the last batch's loss."""
+    import torch
+    import torch.nn.functional as F
+    from stable_baselines3.common.utils import polyak_update
+
+    if gradient_steps <= 0 or len(observations) == 0:
+        return float("nan")
+    obs = torch.as_tensor(observations, dtype=torch.float32, device=model.device)
+    labels = torch.as_tensor(demo.predict(observations)[0], dtype=torch.float32, device=model.device)
+    generator = torch.Generator().manual_seed(seed)
+    model.policy.set_training_mode(True)
+    loss = torch.zeros(())
+    for _ in range(gradient_steps):
+        batch = torch.randint(len(obs), (min(batch_size, len(obs)),), generator=generator)
+        loss = F.mse_loss(model.policy._predict(obs[batch], deterministic=True), labels[batch])
+        model.actor.optimizer.zero_grad()
+        loss.backward()
+        model.actor.optimizer.step()
+    model.policy.set_training_mode(False)
+    if sync_target and hasattr(model, "actor_target"):  # TD3: the target actor starts where the actor now is
+        polyak_update(model.actor.parameters(), model.actor_target.parameters(), 1.0)
+    return loss.item()
+
+
+class DemonstrationPull(BaseCallback):
+    """Behaviour cloning between the RL updates (``bc_steps_per_rollout``).
+
+    After each rollout, before SB3's gradient steps, ``steps`` steps of
+    :func:`pretrain_actor` on replay-buffer observations labelled by ``demo``. Why:
+    without it SAC's first updates after the pre-training undid it (held-out success
+    80% -> 57% in 1,000 steps, ``sac_relax_demo``), its critic's action gradient
+    being noise on so few episodes; with it the actor leaves the demonstration only
+    where the critic's pull outweighs this one.
+    """
+
+    def __init__(self, demo, steps: int, batch_size: int, seed: int = 0) -> None:
+        super().__init__()
+        self.demo, self.steps, self.batch_size = demo, int(steps), int(batch_size)
+        self.rng = np.random.default_rng([seed, 0xB10C])
+
+    def _on_rollout_end(self) -> None:
+        buffer = self.model.replay_buffer
+        seen = buffer.observations[: buffer.size()].reshape(-1, buffer.obs_shape[0])
+        sample = seen[self.rng.integers(len(seen), size=min(len(seen), self.steps * self.batch_size))]
+        seed = int(self.rng.integers(2**31))
+        pretrain_actor(self.model, sample, self.demo, self.steps, self.batch_size, seed, sync_target=False)
+
+    def _on_step(self) -> bool:
+        return True
 
 
 def warmup_critic(model, gradient_steps: int) -> None:
@@ -619,18 +698,44 @@ def start_model(args: argparse.Namespace, run: Run, config: dict[str, Any], hp: 
         buffer = f", replay buffer of {model.replay_buffer.size()}" if algo in OFF_POLICY else ""
         say(f"resumed at {model.num_timesteps} steps{buffer}")
         return model
+    demo = warmup_demonstration(algo, hp, config)
     model = create_model(algo, env, hp, config["seed"], args.device)
     model.set_logger(logger)
     if algo in OFF_POLICY:
         # At most half of a (short) run, so that some learning happens in it.
         n_warm = min(int(hp.algo_kwargs.get("learning_starts", 0)), config["timesteps"] // 2)
         start = time.perf_counter()
-        model.num_timesteps = collect_baseline(model, env, n_warm)
+        warm = collect_warmup(model, env, n_warm, demo, float(hp.avsi["demo_fraction"]), config["seed"])
+        model.num_timesteps = warm["steps"]
         model.learning_starts = model.num_timesteps  # SB3's own (random-action) warm-up is done
+        if demo is not None:
+            loss = pretrain_actor(model, warm["observations"], demo, int(hp.avsi["bc_steps"]), model.batch_size, config["seed"])
+            say(f"demonstrations ({hp.avsi['demo_policy']}): {warm['demo_episodes']} of {warm['episodes']} warm-up "
+                f"episodes; actor pre-trained {hp.avsi['bc_steps']} steps on {len(warm['observations'])} "
+                f"labelled observations (last loss {loss:.4f})")  # fmt: skip
         warmup_critic(model, int(hp.avsi["critic_warmup_steps"]))
-        say(f"warm-up: {model.num_timesteps} baseline transitions, {hp.avsi['critic_warmup_steps']} "
+        say(f"warm-up: {model.num_timesteps} transitions, {hp.avsi['critic_warmup_steps']} "
             f"critic-only updates, {time.perf_counter() - start:.1f} s")  # fmt: skip
     return model
+
+
+def warmup_demonstration(algo: str, hp: Hyperparams, config: dict[str, Any]):
+    """The ``demo_policy`` of the avsi-train block for this run's residual env, or None."""
+    name = hp.avsi.get("demo_policy")
+    if not name:
+        return None
+    if algo not in OFF_POLICY:
+        raise SystemExit(f"avsi-train residual: demo_policy needs an off-policy algorithm ({', '.join(OFF_POLICY)}): "
+                         f"{algo} has no replay buffer to put demonstrations in")  # fmt: skip
+    fraction = float(hp.avsi["demo_fraction"])
+    if not 0.0 <= fraction <= 1.0:
+        raise SystemExit(f"avsi-train residual: demo_fraction must lie in [0, 1], got {fraction}")
+    from policies.demonstrations import make_demonstration
+
+    try:
+        return make_demonstration(name, config["residual_meta"]["residual"])
+    except ValueError as exc:
+        raise SystemExit(f"avsi-train residual: {exc}") from None
 
 
 def start_history(run: Run, config: dict[str, Any], evaluator: Evaluator, say) -> dict[str, Any]:
@@ -654,17 +759,31 @@ def train(model, run: Run, config: dict[str, Any], hp: Hyperparams, evaluator: E
     say = bar.write if progress else print
     evaluation = HeldOutEval(evaluator, run, history, config["residual_meta"], hp.avsi["eval_freq"], say)
     callbacks = [Checkpoints(run, config["algo"], hp.avsi["checkpoint_freq"]), evaluation] + ([bar] if progress else [])
-    start, steps0 = time.perf_counter(), model.num_timesteps
+    if hp.avsi.get("bc_steps_per_rollout"):
+        pull = DemonstrationPull(warmup_demonstration(config["algo"], hp, config), hp.avsi["bc_steps_per_rollout"],
+                                 model.batch_size, config["seed"] + config["resumes"])  # fmt: skip
+        callbacks.append(pull)
+    if hp.avsi.get("bc_steps") and not history["evaluations"]:
+        # The pre-trained actor, before RL moves it: evaluated, and kept as a checkpoint.
+        evaluate_now(evaluation, model)
+        run.checkpoints.mkdir(exist_ok=True)
+        model.save(run.checkpoints / f"model_{model.num_timesteps}_steps.zip")
+    start, steps0, eval_seconds0 = time.perf_counter(), model.num_timesteps, evaluation.seconds
     if config["timesteps"] > model.num_timesteps:
         model.learn(config["timesteps"] - model.num_timesteps, callback=callbacks, reset_num_timesteps=False)
-    wall = time.perf_counter() - start - evaluation.seconds
+    wall = time.perf_counter() - start - (evaluation.seconds - eval_seconds0)
     if not history["evaluations"] or history["evaluations"][-1]["timesteps"] != model.num_timesteps:
-        evaluation.init_callback(model)
-        evaluation.num_timesteps = model.num_timesteps
-        evaluation.evaluate()
+        evaluate_now(evaluation, model)
     steps = model.num_timesteps - steps0
     say(f"trained {steps} steps in {wall:.1f} s ({steps / max(wall, 1e-9):.1f} env steps/s, evaluations excluded); "
         f"best residual {history['best']['success_rate']:.0%} at {history['best']['timesteps']} steps")
+
+
+def evaluate_now(evaluation: HeldOutEval, model) -> None:
+    """A held-out evaluation outside ``learn`` (its callbacks are not running)."""
+    evaluation.init_callback(model)
+    evaluation.num_timesteps = model.num_timesteps
+    evaluation.evaluate()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,155 @@
+"""Demonstrations (``policies.demonstrations``) and what ``avsi-train`` does with them:
+the rule acts only while PSM2 straightens the shunt, moves PSM1's path in a real
+episode, fills the warm-up's share of episodes, and behaviour cloning makes the
+actor imitate it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from avsi_gym.envs.observation import OBS_DIM
+from policies.demonstrations import INSERTION_STAGE, SlackWhileStraightening, make_demonstration
+from policies.loading import PolicyLoadError, load_policy
+from policies.residual import ResidualWrapper, zero_output_layer
+from train import residual as train_residual
+
+PSM1_X_ONLY = [0.15] + [0.0] * 13
+RULE_ENV = {"perception": "oracle", "alpha": PSM1_X_ONLY, "compact_action": True, "accumulate": True}
+
+
+def observations(n: int, seed: int = 0) -> np.ndarray:
+    """Residual observations (40 + 3 wide: compact PSM1 x, offsets) with random stages and PSM1 x commands."""
+    rng = np.random.default_rng(seed)
+    obs = rng.uniform(-1, 1, size=(n, OBS_DIM + 14 + 6))
+    obs[:, INSERTION_STAGE - 1 : INSERTION_STAGE + 2] = 0.0
+    obs[np.arange(n), INSERTION_STAGE - 1 + rng.integers(3, size=n)] = 1.0  # one-hot dilation/insertion/release
+    return obs
+
+
+def test_rule_pushes_only_while_the_scripted_rim_arm_eases_in_the_insertion():
+    rule = SlackWhileStraightening(action_dims=[0])
+    obs = observations(500)
+    action, _ = rule.predict(obs)
+    expected = (obs[:, INSERTION_STAGE] == 1.0) & (obs[:, OBS_DIM] < -0.05)
+    assert action.shape == (500, 1) and action.dtype == np.float32
+    np.testing.assert_array_equal(action[:, 0], np.where(expected, -1.0, 0.0))
+    assert 0 < expected.sum() < 500
+    np.testing.assert_array_equal(rule.predict(obs[3])[0], action[3])  # one observation, SB3's way
+    wide = SlackWhileStraightening(action_dims=[2, 0, 5])  # PSM1 x is the second dimension acted on
+    assert np.flatnonzero(wide.predict(obs[expected][:1])[0][0]).tolist() == [1]
+
+
+def test_rule_refuses_residuals_it_cannot_act_through():
+    with pytest.raises(ValueError, match="drives PSM1's x"):
+        SlackWhileStraightening(action_dims=[7, 8, 9])
+    with pytest.raises(ValueError, match="accumulate=True"):
+        make_demonstration("slack_while_straightening", {"task": "insertion", "accumulate": False, "action_dims": [0]})
+    with pytest.raises(ValueError, match="unknown demo_policy 'nope'"):
+        make_demonstration("nope", {})
+
+
+def test_rule_gives_the_rim_slack_in_a_real_episode_and_runs_in_eval_as_a_model_would():
+    """The rule through ``ResidualWrapper`` and as ``avsi-eval``'s ``demo:`` policy on a twin env:
+    the same total actions step by step, and millimetres of slack along world -x."""
+    wrapped = ResidualWrapper(gym.make("AVSI/ShuntInsertion-v0", shunt_od_mm=14, perception="oracle"),
+                              alpha=PSM1_X_ONLY, compact_action=True, accumulate=True)  # fmt: skip
+    plain = gym.make("AVSI/ShuntInsertion-v0", shunt_od_mm=14, perception="oracle")
+    rule = make_demonstration("slack_while_straightening", wrapped.residual_config())
+    policy = load_policy("demo:slack_while_straightening", plain)
+    obs, _ = wrapped.reset(seed=5)
+    plain_obs, _ = plain.reset(seed=5)
+    pushes, start = 0, True
+    while True:
+        action, _ = rule.predict(obs)
+        straightening = wrapped.unwrapped.stage == "insertion" and wrapped._base_action[0] < -0.05
+        assert action[0] == (-1.0 if straightening else 0.0)
+        pushes += int(straightening)
+        obs, _, terminated, truncated, info = wrapped.step(action)
+        total, _ = policy.predict(plain_obs, episode_start=[start])
+        start = False
+        np.testing.assert_array_equal(total, info["total_action"])
+        plain_obs, *_ = plain.step(total)
+        if terminated or truncated:
+            break
+    psm1_offset_x = obs[-6] * 0.01  # offsets close the observation: PSM1's (x, y, z) then PSM2's, cm
+    wrapped.close(), plain.close()
+    assert pushes > 10
+    assert psm1_offset_x < -1e-3  # eased by millimetres along world -x, as the scripted relax
+    with pytest.raises(PolicyLoadError, match="unknown demonstration 'nope'"):
+        load_policy("demo:nope", plain)
+
+
+def test_warmup_runs_the_demonstrations_share_and_cloning_imitates_it():
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.env_util import make_vec_env
+
+    env = make_vec_env(train_residual.make_env, n_envs=1, seed=0,
+                       env_kwargs={"env_id": "AVSI/InsertionResidual-v0", "dilate": False, **RULE_ENV})  # fmt: skip
+    rule = SlackWhileStraightening(action_dims=[0])
+    model = SAC("MlpPolicy", env, buffer_size=1000, batch_size=64, seed=0, policy_kwargs={"net_arch": [64, 64]})
+    zero_output_layer(model)
+    warm = train_residual.collect_warmup(model, env, 40, rule, demo_fraction=1.0, seed=0)
+    assert warm["steps"] == 40 and warm["observations"].shape == (40, env.observation_space.shape[0])
+    stored = model.replay_buffer.actions[:40, 0, 0]
+    np.testing.assert_array_equal(stored, rule.predict(warm["observations"])[0][:, 0])
+    none = SAC("MlpPolicy", env, buffer_size=1000, seed=0)
+    assert train_residual.collect_warmup(none, env, 20, rule, demo_fraction=0.0)["demo_episodes"] == 0
+    assert not none.replay_buffer.actions[:20].any()  # the baseline's episodes: residual 0
+
+    # Cloning: on observations where the rule pushes in half the cases, the actor learns the step.
+    obs = observations(1000, seed=1)[:, : env.observation_space.shape[0]]
+    obs[:, OBS_DIM] = np.random.default_rng(2).uniform(-0.3, 0.3, size=len(obs))
+    labels = rule.predict(obs)[0]
+    before = model.predict(obs, deterministic=True)[0]
+    loss = train_residual.pretrain_actor(model, obs, rule, gradient_steps=500, batch_size=128, seed=0)
+    after = model.predict(obs, deterministic=True)[0]
+    assert np.mean((before - labels) ** 2) > 0.1
+    assert loss < 0.05 and np.mean((after - labels) ** 2) < 0.05
+
+    # Between RL updates the pull clones on what the replay buffer holds.
+    fresh = SAC("MlpPolicy", env, buffer_size=1000, batch_size=64, seed=0, policy_kwargs={"net_arch": [64, 64]})
+    zero_output_layer(fresh)
+    for row in obs[:500]:
+        fresh.replay_buffer.add(row[None], row[None], np.zeros((1, 1)), np.zeros(1), np.zeros(1), [{}])
+    pull = train_residual.DemonstrationPull(rule, steps=500, batch_size=128)
+    pull.init_callback(fresh)
+    pull.on_rollout_end()
+    assert np.mean((fresh.predict(obs[:500], deterministic=True)[0] - labels[:500]) ** 2) < 0.05
+    env.close()
+
+
+def tiny_demo_hyperparams(path: Path, algo_block: str = "") -> Path:
+    path.write_text(
+        "AVSI/InsertionResidual-v0:\n"
+        "  n_timesteps: 160\n  policy: MlpPolicy\n"
+        "  env_kwargs: {perception: oracle, dilate: false, alpha: [0.15, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0],"
+        " compact_action: true, accumulate: true}\n"
+        f"  buffer_size: 1000\n  batch_size: 32\n  learning_starts: 80\n  gradient_steps: 1\n{algo_block}"
+        '  policy_kwargs: "dict(net_arch=[32, 32])"\n'
+        "avsi-train:\n"
+        "  AVSI/InsertionResidual-v0: {demo_policy: slack_while_straightening, demo_fraction: 0.5, bc_steps: 20,"
+        " bc_steps_per_rollout: 2, critic_warmup_steps: 5, eval_freq: 1000, eval_episodes: 1, checkpoint_freq: 1000}\n"
+    )
+    return path
+
+
+def test_training_from_a_demonstration_clones_evaluates_and_pulls(tmp_path):
+    run = tmp_path / "run"
+    argv = ["--algo", "sac", "--n-envs", "1", "--hyperparams", str(tiny_demo_hyperparams(tmp_path / "demo.yml")),
+            "--out", str(run), "--no-progress"]  # fmt: skip
+    assert train_residual.main(argv) == 0
+    history = json.loads((run / "evaluations.json").read_text())
+    assert [e["timesteps"] for e in history["evaluations"]] == [80, 160]  # after cloning, and at the end
+    assert (run / "checkpoints" / "model_80_steps.zip").is_file()  # the cloned actor, kept
+
+
+def test_a_demonstration_needs_a_replay_buffer(tmp_path):
+    argv = ["--algo", "ppo", "--n-envs", "1", "--hyperparams", str(tiny_demo_hyperparams(tmp_path / "demo.yml")),
+            "--out", str(tmp_path / "run"), "--no-progress"]  # fmt: skip
+    with pytest.raises(SystemExit, match="demo_policy needs an off-policy algorithm"):
+        train_residual.main(argv)
