@@ -474,7 +474,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="comma-separated cell keys or prefixes, e.g. dilation_screw or "
                              "dilation_screw/30deg/14mm (default: all)")  # fmt: skip
     parser.add_argument("--policy", action="append", default=None,
-                        help="'scripted' (default), 'residual' (the shipped model) or a path to a trained "
+                        help="'scripted' (default), 'residual' or 'residual_v0' (the shipped models), "
+                             "'demo:slack_while_straightening' (a hand-written residual) or a path to a trained "
                              "model; repeat it to run several on the same seeds, side by side")  # fmt: skip
     parser.add_argument("--perception", default="unet", choices=("unet", "unet-gray", "oracle"),
                         help="how the rim is perceived (default: unet, the paper's pipeline)")  # fmt: skip

@@ -612,11 +612,16 @@ def test_recorded_experiment_hyperparameters_build_their_env_and_model(path):
     assert not model.predict(obs, deterministic=True)[0].any()  # a fresh model is the baseline, with gSDE too
 
 
-def test_the_shipped_residual_loads_with_its_training_metadata():
+@pytest.mark.parametrize("name", sorted(SHIPPED_MODELS))
+def test_the_shipped_residuals_load_with_their_training_metadata(name):
     env = gym.make("AVSI/ShuntInsertion-v0", **ORACLE)
-    policy = load_policy("residual", env)
-    assert SHIPPED_MODELS["residual"].is_file() and policy.task == "insertion"
-    np.testing.assert_array_equal(policy.alpha, np.float32(INSERTION_ALPHA))
+    policy = load_policy(name, env)
+    assert SHIPPED_MODELS[name].is_file() and policy.task == "insertion"
+    if name == "residual":  # PSM1's pull axis, on its path, seeing the grip forces
+        np.testing.assert_array_equal(policy.alpha, np.float32([0.15] + [0.0] * 13))
+        assert policy.path is not None and policy.read_forces is not None
+    else:
+        np.testing.assert_array_equal(policy.alpha, np.float32(INSERTION_ALPHA))
     obs, _ = env.reset(seed=SEED)
     action, _ = policy.predict(obs, episode_start=[True])
     assert action.shape == (14,) and np.all(np.abs(action) <= 1)
