@@ -148,8 +148,13 @@ def test_training_from_a_demonstration_clones_evaluates_and_pulls(tmp_path):
     assert (run / "checkpoints" / "model_80_steps.zip").is_file()  # the cloned actor, kept
 
 
-def test_a_demonstration_needs_a_replay_buffer(tmp_path):
+def test_a_demonstration_needs_a_replay_buffer_and_cloning_needs_a_demonstration(tmp_path):
     argv = ["--algo", "ppo", "--n-envs", "1", "--hyperparams", str(tiny_demo_hyperparams(tmp_path / "demo.yml")),
             "--out", str(tmp_path / "run"), "--no-progress"]  # fmt: skip
     with pytest.raises(SystemExit, match="demo_policy needs an off-policy algorithm"):
+        train_residual.main(argv)
+    no_demo = tmp_path / "no_demo.yml"
+    no_demo.write_text((tmp_path / "demo.yml").read_text().replace("demo_policy: slack_while_straightening, ", ""))
+    argv = ["--algo", "sac", "--n-envs", "1", "--hyperparams", str(no_demo), "--out", str(tmp_path / "run2"), "--no-progress"]
+    with pytest.raises(SystemExit, match="bc_steps and bc_steps_per_rollout clone a demonstration: give demo_policy"):
         train_residual.main(argv)

@@ -723,6 +723,10 @@ def warmup_demonstration(algo: str, hp: Hyperparams, config: dict[str, Any]):
     """The ``demo_policy`` of the avsi-train block for this run's residual env, or None."""
     name = hp.avsi.get("demo_policy")
     if not name:
+        cloning = [k for k in ("bc_steps", "bc_steps_per_rollout") if hp.avsi.get(k)]
+        if cloning:
+            raise SystemExit(f"avsi-train residual: {' and '.join(cloning)} clone a demonstration: give demo_policy "
+                             "(one of policies.demonstrations.DEMONSTRATIONS) in the avsi-train block")  # fmt: skip
         return None
     if algo not in OFF_POLICY:
         raise SystemExit(f"avsi-train residual: demo_policy needs an off-policy algorithm ({', '.join(OFF_POLICY)}): "
