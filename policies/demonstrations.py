@@ -11,7 +11,7 @@ imitate it before SAC or TD3 learns on (see ``train/residual.py``).
     demo = make_demonstration("slack_while_straightening", env.get_wrapper_attr("residual_config")())
     action, _ = demo.predict(obs)
 
-Each rule also names the residual it was measured on (:data:`MEASURED_ON`), so
+Each rule also names the residual it was measured on (its ``MEASURED_ON``), so
 ``avsi-eval table1 --policy demo:slack_while_straightening`` runs it on Table I
 like a trained model (``policies.loading``).
 """
@@ -50,6 +50,16 @@ class SlackWhileStraightening:
     rim arm by a fraction of a millimetre.
     """
 
+    MEASURED_ON: dict[str, Any] = {
+        "task": "insertion",
+        "alpha": [0.15] + [0.0] * (2 * ARM_ACTION_DIM - 1),  # PSM1 x: up to 3.75 mm/s more
+        "action_dims": [PSM1_X],
+        "accumulate": True,
+        "observe_forces": False,
+    }
+    """The residual settings (``ResidualWrapper.residual_config()`` keys) the rule runs on in
+    ``avsi-eval``: those its measurements in the README were made with."""
+
     def __init__(self, action_dims: Sequence[int], push: float = -1.0, threshold: float = -0.05) -> None:
         dims = [int(d) for d in action_dims]
         if PSM1_X not in dims:
@@ -85,19 +95,6 @@ class SlackWhileStraightening:
 DEMONSTRATIONS = {"slack_while_straightening": SlackWhileStraightening}
 """Demonstration rules by the name ``avsi-train``'s ``demo_policy`` gives."""
 
-MEASURED_ON: dict[str, dict[str, Any]] = {
-    "slack_while_straightening": {
-        "task": "insertion",
-        "alpha": [0.15] + [0.0] * (2 * ARM_ACTION_DIM - 1),  # PSM1 x: up to 3.75 mm/s more
-        "action_dims": [PSM1_X],
-        "accumulate": True,
-        "observe_forces": False,
-    },
-}
-"""The residual settings (``ResidualWrapper.residual_config()`` keys) each rule runs on in
-``avsi-eval``: those its measurements in the README were made with."""
-
-
 def make_demonstration(name: str, residual_config: dict[str, Any]):
     """The demonstration ``name`` for a residual env of this ``residual_config``."""
     if name not in DEMONSTRATIONS:
@@ -106,12 +103,12 @@ def make_demonstration(name: str, residual_config: dict[str, Any]):
 
 
 def demonstration_policy(name: str) -> tuple[SlackWhileStraightening, dict[str, Any]]:
-    """The rule ``name`` and its residual metadata (:data:`MEASURED_ON`), as a trained model
+    """The rule ``name`` and its residual metadata (its ``MEASURED_ON``), as a trained model
     and its ``best_model.json`` would be: what ``policies.loading`` wraps for ``avsi-eval``."""
-    if name not in MEASURED_ON:
-        raise ValueError(f"unknown demonstration {name!r}; known: {', '.join(MEASURED_ON)}")
-    residual = MEASURED_ON[name]
+    if name not in DEMONSTRATIONS:
+        raise ValueError(f"unknown demonstration {name!r}; known: {', '.join(DEMONSTRATIONS)}")
+    residual = DEMONSTRATIONS[name].MEASURED_ON
     return make_demonstration(name, residual), {"residual": residual}
 
 
-__all__ = ["DEMONSTRATIONS", "MEASURED_ON", "SlackWhileStraightening", "demonstration_policy", "make_demonstration"]
+__all__ = ["DEMONSTRATIONS", "SlackWhileStraightening", "demonstration_policy", "make_demonstration"]
