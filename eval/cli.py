@@ -14,6 +14,7 @@ from avsi_gym.cli import dispatch
 # name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "table1": ("eval.table1", "reproduce the paper's Table I in simulation and compare"),
+    "merge": ("eval.merge", "pool Table I runs of different seeds into one table"),
     "video": ("eval.video", "record a video of one trial"),
     "segmentation": ("eval.segmentation", "mean IoU of a segmentation model on a data split"),
     "perception": ("eval.perception", "rim estimation accuracy on held-out renders, with overlay images"),

@@ -1,0 +1,140 @@
+"""Pool Table I runs of different seeds into one table: ``avsi-eval merge``.
+
+    avsi-eval table1 --trials 100 --seed 0 --policy scripted --policy residual --out results/seed0
+    avsi-eval table1 --trials 100 --seed 1 --policy scripted --policy residual --out results/seed1
+    avsi-eval merge results/seed0/table1.json results/seed1/table1.json --out results/pooled
+
+Each cell of the pooled table holds every trial of the runs (200 above), with its
+Wilson interval over all of them. Policies that ran on the same seeds in each run
+stay paired trial by trial, so the McNemar column still compares them. The runs
+must share the perception and must not share a trial seed: the same trial twice
+would count as two.
+
+Why pool rather than run once with more trials: a run made earlier, or on another
+machine, keeps its worth. Outcomes of one seed can differ between machines (the
+contact-rich trials are chaotic, and float rounding differs between CPUs), so each
+run pairs its policies on one machine; the pooled rates compare like with like.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from eval.table1 import FAILURE_MODES, markdown_table, row_key, wilson_interval, write_outputs
+
+ROW_FIELDS = ("experiment", "vessel_angle_deg", "shunt_od_mm", "attempts", "successes", "failures", "sim_unstable",
+              "seeds", "outcomes")  # fmt: skip
+"""The fields of a table1.json row a merge reads (``eval.table1.summarize`` writes them)."""
+
+
+def read_table(path: Path) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Rows and config of a table1.json written by ``avsi-eval table1`` (or by this merge)."""
+    try:
+        data = json.loads(Path(path).read_text())
+        rows, config = data["rows"], data["config"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: not a table1.json written by avsi-eval table1 ({type(exc).__name__}: {exc})") from None
+    for row in rows:
+        missing = [k for k in ROW_FIELDS if k not in row]
+        if missing:
+            raise ValueError(f"{path}: a row lacks {', '.join(missing)}; not a table1.json written by avsi-eval table1")
+    return rows, config
+
+
+def _weighted_mean(rows: list[dict[str, Any]], key: str) -> float | None:
+    """Mean of a per-row mean over all trials (rows weighted by attempts); None without values."""
+    known = [(r[key], r["attempts"]) for r in rows if r.get(key) is not None and r["attempts"] > 0]
+    total = sum(n for _, n in known)
+    return sum(v * n for v, n in known) / total if total else None
+
+
+def merge_cell(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """One cell's rows (one policy, one per run) pooled into one row of the same schema."""
+    first = rows[0]
+    seeds = [s for r in rows for s in r["seeds"]]
+    if len(set(seeds)) != len(seeds):
+        repeated = sorted({s for s in seeds if seeds.count(s) > 1})
+        raise ValueError(f"{row_key(first)} ({first.get('policy', 'scripted')}): trial seed(s) {repeated[:3]} are in "
+                         "more than one run; merge runs made with different --seed")  # fmt: skip
+    attempts = sum(r["attempts"] for r in rows)
+    successes = sum(r["successes"] for r in rows)
+    strains = [r["max_peak_strain"] for r in rows if r.get("max_peak_strain") is not None]
+    merged = {
+        **{k: first[k] for k in ("experiment", "vessel_angle_deg", "shunt_od_mm")},
+        "attempts": attempts,
+        "successes": successes,
+        "success_rate": successes / attempts if attempts else None,
+        "success_ci95": list(wilson_interval(successes, attempts)),
+        "avg_trial_time_s": _weighted_mean(rows, "avg_trial_time_s"),
+        "failures": {m: sum(r["failures"][m] for r in rows) for m in FAILURE_MODES},
+        "sim_unstable": sum(r["sim_unstable"] for r in rows),
+        "mean_peak_strain": _weighted_mean(rows, "mean_peak_strain"),
+        "max_peak_strain": max(strains) if strains else None,
+        "seeds": seeds,
+        "outcomes": [o for r in rows for o in r["outcomes"]],
+        "rim_not_found": sum(r.get("rim_not_found", 0) for r in rows),
+        "paper": first.get("paper"),
+    }
+    if "policy" in first:
+        merged["policy"] = first["policy"]
+    return merged
+
+
+def merge_tables(tables: Sequence[list[dict[str, Any]]]) -> list[dict[str, Any]]:
+    """Rows of several runs pooled per (policy, cell), in the order they first appear.
+
+    A (policy, cell) that only some runs hold is pooled over those runs; its seeds
+    then differ from another policy's, and the table shows no pairing for it.
+    """
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for rows in tables:
+        for row in rows:
+            groups.setdefault((row.get("policy", "scripted"), row_key(row)), []).append(row)
+    return [merge_cell(rows) for rows in groups.values()]
+
+
+def merged_config(paths: Sequence[Path], configs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """What the pooled table is made of; refuses runs with different perception."""
+    perceptions = {c.get("perception") for c in configs}
+    if len(perceptions) > 1:
+        raise ValueError(f"the runs used different perception ({', '.join(map(str, sorted(perceptions, key=str)))}); "
+                         "pool only runs of one")  # fmt: skip
+    return {
+        "merged_from": [str(p) for p in paths],
+        "seed": [c.get("seed") for c in configs],
+        "trials": sum(int(c.get("trials") or 0) for c in configs),
+        "perception": perceptions.pop(),
+        "sources": list(configs),
+    }
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="avsi-eval merge", description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser.add_argument("tables", type=Path, nargs="+", metavar="TABLE1_JSON", help="table1.json files of the runs")
+    parser.add_argument("--out", type=Path, required=True, help="output folder of the pooled table1.{json,csv,md,png}")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        read = [read_table(p) for p in args.tables]
+        config = merged_config(args.tables, [c for _, c in read])
+        rows = merge_tables([r for r, _ in read])
+    except ValueError as exc:
+        print(f"avsi-eval merge: error: {exc}", file=sys.stderr)
+        return 2
+    paths = write_outputs(rows, config, args.out)
+    print(markdown_table(rows), end="")
+    print(f"\nwrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
