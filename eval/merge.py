@@ -25,7 +25,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from eval.table1 import FAILURE_MODES, markdown_table, row_key, wilson_interval, write_outputs
+from eval.table1 import FAILURE_MODES, publish, row_key, wilson_interval
 
 ROW_FIELDS = ("experiment", "vessel_angle_deg", "shunt_od_mm", "attempts", "successes", "failures", "sim_unstable",
               "seeds", "outcomes")  # fmt: skip
@@ -130,9 +130,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as exc:
         print(f"avsi-eval merge: error: {exc}", file=sys.stderr)
         return 2
-    paths = write_outputs(rows, config, args.out)
-    print(markdown_table(rows), end="")
-    print(f"\nwrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)
+    publish(rows, config, args.out)
     return 0
 
 

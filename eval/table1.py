@@ -306,6 +306,13 @@ def write_outputs(rows: list[dict[str, Any]], config: dict[str, Any], out_dir: P
     return paths
 
 
+def publish(rows: list[dict[str, Any]], config: dict[str, Any], out_dir: Path) -> None:
+    """Write the outputs, print the Markdown table, and say where the files went (stderr)."""
+    paths = write_outputs(rows, config, out_dir)
+    print(markdown_table(rows), end="")
+    print(f"\nwrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)
+
+
 # --------------------------------------------------------------------------- running
 
 
@@ -575,9 +582,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("\ninterrupted: pending trials cancelled, nothing written", file=sys.stderr)
         return 130
-    paths = write_outputs(rows, config, args.out)
-    print(markdown_table(rows), end="")
-    print(f"\nwrote {', '.join(str(p) for p in paths.values())}", file=sys.stderr)
+    publish(rows, config, args.out)
     return 0
 
 
