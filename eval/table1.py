@@ -482,7 +482,8 @@ def build_parser() -> argparse.ArgumentParser:
                              "dilation_screw/30deg/14mm (default: all)")  # fmt: skip
     parser.add_argument("--policy", action="append", default=None,
                         help="'scripted' (default), 'residual' or 'residual_v0' (the shipped models), "
-                             "'demo:slack_while_straightening' (a hand-written residual) or a path to a trained "
+                             "'demo:NAME' (a hand-written residual of policies.demonstrations: slack_while_straightening, "
+                             "seat_deeper_while_screwing) or a path to a trained "
                              "model; repeat it to run several on the same seeds, side by side")  # fmt: skip
     parser.add_argument("--perception", default="unet", choices=("unet", "unet-gray", "oracle"),
                         help="how the rim is perceived (default: unet, the paper's pipeline)")  # fmt: skip

@@ -11,6 +11,13 @@ imitate it before SAC or TD3 learns on (see ``train/residual.py``).
     demo = make_demonstration("slack_while_straightening", env.get_wrapper_attr("residual_config")())
     action, _ = demo.predict(obs)
 
+The rules (:data:`DEMONSTRATIONS`):
+
+| name | arm, action | acts while | why |
+|---|---|---|---|
+| ``slack_while_straightening`` | PSM1 world x, -1 | PSM2 straightens the shunt | 14 mm rims slip out of PSM1's jaw then |
+| ``seat_deeper_while_screwing`` | PSM2 translation, along the rim's inward normal, up to 4 mm | PSM2 screws a shunt under 11 mm | the released 8 mm shunt tumbles in a 30 deg lumen |
+
 Each rule also names the residual it was measured on (its ``MEASURED_ON``), so
 ``avsi-eval table1 --policy demo:slack_while_straightening`` runs it on Table I
 like a trained model (``policies.loading``).
@@ -26,7 +33,7 @@ from gymnasium import spaces
 
 from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT, STAGES
 from avsi_gym.motion import ARM_ACTION_DIM
-from policies.residual import residual_observation_space
+from policies.residual import FEATURE_SCALE, PATH_OFFSET_LIMIT, residual_observation_space
 
 PSM1_X = 0
 """Action index of PSM1's world-x translation (the rim arm's pull axis)."""
@@ -92,7 +99,75 @@ class SlackWhileStraightening:
         return (action[0] if np.ndim(observation) == 1 else action), state
 
 
-DEMONSTRATIONS = {"slack_while_straightening": SlackWhileStraightening}
+PSM2_TRANSLATION = (ARM_ACTION_DIM, ARM_ACTION_DIM + 1, ARM_ACTION_DIM + 2)
+"""Action indices of PSM2's world-frame translation (the shunt arm)."""
+
+
+class SeatDeeperWhileScrewing:
+    """Screw a small shunt deeper into the lumen before it is released.
+
+    Why: at 30 deg / 8 mm the scripted controller releases the shunt 10.5 mm below the
+    rim plane, tilted with the vessel, and in about one trial in nine it tumbles in the
+    lumen (S). A screw descent of 8.5 mm instead of 4.5 mm kept more of them in
+    (185 against 175 of 200 paired trials, ``docs/scripted-variants/descent85_seed*.json``)
+    and left the other 8 mm cells as they were. This rule does the same as a residual:
+    while PSM2 screws (its scripted rotation about the fitted rim normal exceeds
+    ``screw_rate``, in the insertion stage) a shunt narrower than ``max_shunt_od``, it
+    moves PSM2 along the rim's inward normal until its path offset has gone ``extra_depth``
+    that way. It needs ``accumulate`` (the offset is what it reads and grows).
+    """
+
+    MEASURED_ON: dict[str, Any] = {
+        "task": "insertion",
+        "alpha": [0.0] * ARM_ACTION_DIM + [0.15] * 3 + [0.0] * (ARM_ACTION_DIM - 3),  # PSM2 xyz: 3.75 mm/s
+        "action_dims": list(PSM2_TRANSLATION),
+        "accumulate": True,
+        "observe_forces": False,
+    }
+    """The residual settings the rule runs on in ``avsi-eval`` (``demo:seat_deeper_while_screwing``)."""
+
+    def __init__(self, action_dims: Sequence[int], extra_depth: float = 4.0e-3, max_shunt_od: float = 11.0e-3,
+                 screw_rate: float = 0.05) -> None:  # fmt: skip
+        dims = [int(d) for d in action_dims]
+        if not set(PSM2_TRANSLATION) <= set(dims):
+            raise ValueError(f"seat_deeper_while_screwing drives PSM2's translation (actions {list(PSM2_TRANSLATION)}); "
+                             f"the residual acts on {dims}")  # fmt: skip
+        if not 0.0 < extra_depth <= PATH_OFFSET_LIMIT:
+            raise ValueError(f"extra_depth must lie in (0, {PATH_OFFSET_LIMIT}] m (the path offset limit), got {extra_depth}")
+        self.n_action = len(dims)
+        self.index = [dims.index(d) for d in PSM2_TRANSLATION]
+        self.extra_depth, self.max_shunt_od, self.screw_rate = float(extra_depth), float(max_shunt_od), float(screw_rate)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(self.n_action,), dtype=np.float32)
+        self.observation_space: spaces.Box | None = None
+
+    @classmethod
+    def from_residual_config(cls, config: dict[str, Any], **kwargs: Any) -> "SeatDeeperWhileScrewing":
+        """The rule for a residual env of this ``ResidualWrapper.residual_config()``."""
+        if config.get("task") not in ("insertion", "full") or not config.get("accumulate"):
+            raise ValueError("seat_deeper_while_screwing needs an insertion or full-task residual with accumulate=True "
+                             f"(got task {config.get('task')!r}, accumulate={config.get('accumulate')})")  # fmt: skip
+        rule = cls(config["action_dims"], **kwargs)
+        rule.observe_forces = bool(config.get("observe_forces"))
+        rule.observation_space = residual_observation_space(2 * ARM_ACTION_DIM, rule.observe_forces, True)
+        return rule
+
+    def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> tuple[np.ndarray, Any]:  # fmt: skip
+        """The residual for one observation or a batch (rows); SB3's signature."""
+        obs = np.array(observation, dtype=np.float64, ndmin=2)
+        normal = obs[:, slice(*OBS_LAYOUT["rim_normal"])]
+        psm2_rotation = obs[:, OBS_DIM + ARM_ACTION_DIM + 3 : OBS_DIM + ARM_ACTION_DIM + 6]
+        psm2_offset = obs[:, -3:] * FEATURE_SCALE  # the last path offset is PSM2's (cm -> m)
+        shunt_od = obs[:, OBS_LAYOUT["shunt_od"][0]] * FEATURE_SCALE
+        depth_gone = -np.sum(psm2_offset * normal, axis=1)
+        screwing = (obs[:, INSERTION_STAGE] > 0.5) & (np.sum(psm2_rotation * normal, axis=1) > self.screw_rate)
+        push = screwing & (shunt_od < self.max_shunt_od) & (depth_gone < self.extra_depth)
+        action = np.zeros((len(obs), self.n_action), dtype=np.float32)
+        action[:, self.index] = np.where(push[:, None], -normal, 0.0)
+        return (action[0] if np.ndim(observation) == 1 else action), state
+
+
+DEMONSTRATIONS = {"slack_while_straightening": SlackWhileStraightening, "seat_deeper_while_screwing": SeatDeeperWhileScrewing}
 """Demonstration rules by the name ``avsi-train``'s ``demo_policy`` gives."""
 
 def make_demonstration(name: str, residual_config: dict[str, Any]):
@@ -111,4 +186,4 @@ def demonstration_policy(name: str) -> tuple[SlackWhileStraightening, dict[str, 
     return make_demonstration(name, residual), {"residual": residual}
 
 
-__all__ = ["DEMONSTRATIONS", "SlackWhileStraightening", "demonstration_policy", "make_demonstration"]
+__all__ = ["DEMONSTRATIONS", "SeatDeeperWhileScrewing", "SlackWhileStraightening", "demonstration_policy", "make_demonstration"]

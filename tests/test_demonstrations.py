@@ -1,7 +1,8 @@
 """Demonstrations (``policies.demonstrations``) and what ``avsi-train`` does with them:
-the rule acts only while PSM2 straightens the shunt, moves PSM1's path in a real
+the slack rule acts only while PSM2 straightens the shunt, moves PSM1's path in a real
 episode, fills the warm-up's share of episodes, and behaviour cloning makes the
-actor imitate it."""
+actor imitate it; the seating rule moves PSM2 inward only while it screws a small
+shunt, by its depth and no more."""
 
 from __future__ import annotations
 
@@ -12,8 +13,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from avsi_gym.envs.observation import OBS_DIM
-from policies.demonstrations import INSERTION_STAGE, SlackWhileStraightening, make_demonstration
+from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT
+from policies.demonstrations import (
+    INSERTION_STAGE,
+    PSM2_TRANSLATION,
+    SeatDeeperWhileScrewing,
+    SlackWhileStraightening,
+    make_demonstration,
+)
 from policies.loading import PolicyLoadError, load_policy
 from policies.residual import ResidualWrapper, zero_output_layer
 from train import residual as train_residual
@@ -82,6 +89,66 @@ def test_rule_gives_the_rim_slack_in_a_real_episode_and_runs_in_eval_as_a_model_
     assert psm1_offset_x < -1e-3  # eased by millimetres along world -x, as the scripted relax
     with pytest.raises(PolicyLoadError, match="unknown demonstration 'nope'"):
         load_policy("demo:nope", plain)
+
+
+def screwing_observations(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Residual observations (both arms, offsets, no forces) with random rim normals, stages,
+    shunt sizes, PSM2 rotation commands and PSM2 offsets; and the rim normals."""
+    obs = observations(n, seed)
+    rng = np.random.default_rng(seed + 100)
+    normal = rng.normal(size=(n, 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    obs[:, slice(*OBS_LAYOUT["rim_normal"])] = normal
+    obs[:, OBS_LAYOUT["shunt_od"][0]] = rng.choice([0.8, 1.4], size=n)  # cm: 8 or 14 mm
+    rotation = rng.uniform(-0.2, 0.2, size=(n, 1))  # about the normal, rad/s units of the action
+    obs[:, OBS_DIM + 10 : OBS_DIM + 13] = rotation * normal
+    obs[:, -3:] = -normal * rng.uniform(0.0, 0.6, size=(n, 1))  # PSM2's offset inward, 0-6 mm, in cm
+    return obs, normal
+
+
+def test_seating_rule_moves_psm2_inward_only_while_it_screws_a_small_shunt():
+    rule = SeatDeeperWhileScrewing(action_dims=list(PSM2_TRANSLATION))
+    obs, normal = screwing_observations(2000)
+    action, _ = rule.predict(obs)
+    depth_gone = -np.sum(obs[:, -3:] * 0.01 * normal, axis=1)
+    screwing = np.sum(obs[:, OBS_DIM + 10 : OBS_DIM + 13] * normal, axis=1) > 0.05
+    expected = (obs[:, INSERTION_STAGE] == 1.0) & screwing & (obs[:, OBS_LAYOUT["shunt_od"][0]] < 1.1) & (depth_gone < 4e-3)
+    assert 50 < expected.sum() < 1000
+    np.testing.assert_allclose(action[expected], -normal[expected], rtol=1e-6)  # along the rim's inward normal
+    assert not action[~expected].any()
+    assert action.dtype == np.float32 and rule.predict(obs[0])[0].shape == (3,)
+
+
+def test_seating_rule_refuses_residuals_it_cannot_act_through():
+    with pytest.raises(ValueError, match="drives PSM2's translation"):
+        SeatDeeperWhileScrewing(action_dims=[0, 7, 8])
+    with pytest.raises(ValueError, match="extra_depth must lie in"):
+        SeatDeeperWhileScrewing(action_dims=[7, 8, 9], extra_depth=0.01)
+    with pytest.raises(ValueError, match="accumulate=True"):
+        make_demonstration("seat_deeper_while_screwing", {"task": "insertion", "accumulate": False, "action_dims": [7, 8, 9]})
+
+
+def test_seating_rule_releases_the_8mm_shunt_its_depth_deeper_in_a_real_episode():
+    """``demo:seat_deeper_while_screwing`` against the scripted controller on one seed: PSM2's
+    path ends 4 mm inward along the fitted rim normal, and so does the released shunt."""
+    released = {}
+    for name in ("scripted", "demo:seat_deeper_while_screwing"):
+        env = gym.make("AVSI/ShuntInsertion-v0", shunt_od_mm=8, vessel_angle_deg=30, perception="oracle")
+        policy = load_policy(name, env)
+        obs, _ = env.reset(seed=3)
+        normal = obs[slice(*OBS_LAYOUT["rim_normal"])].copy()
+        start = True
+        while env.unwrapped.stage != "release":
+            action, _ = policy.predict(obs, episode_start=[start])
+            start = False
+            obs, _, terminated, truncated, _ = env.step(action)
+            assert not (terminated or truncated)
+        released[name] = env.unwrapped.sim.shunt_pose()[:3, 3] @ normal
+        if name != "scripted":
+            offset = policy.path.offsets[0, 1]  # PSM2's, m
+            assert -offset @ normal == pytest.approx(4e-3, abs=0.2e-3)
+        env.close()
+    assert released["scripted"] - released["demo:seat_deeper_while_screwing"] == pytest.approx(4e-3, abs=1.0e-3)
 
 
 def test_warmup_runs_the_demonstrations_share_and_cloning_imitates_it():
