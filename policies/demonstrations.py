@@ -41,7 +41,31 @@ INSERTION_STAGE = OBS_LAYOUT["stage"][0] + STAGES.index("insertion")
 """Observation index of the one-hot stage entry for the insertion."""
 
 
-class SlackWhileStraightening:
+class PathRule:
+    """A rule on an accumulating insertion (or full-task) residual: what both rules share."""
+
+    NAME = ""
+    """The rule's name in :data:`DEMONSTRATIONS` (and after ``demo:``)."""
+    MEASURED_ON: dict[str, Any] = {}
+    """The residual settings the rule runs on in ``avsi-eval``: those its README measurements used."""
+
+    def __init__(self, action_dims: Sequence[int]) -> None:
+        self.n_action = len(action_dims)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(self.n_action,), dtype=np.float32)
+        self.observation_space: spaces.Box | None = None  # known once the residual is (from_residual_config)
+
+    @classmethod
+    def from_residual_config(cls, config: dict[str, Any], **kwargs: Any):
+        """The rule for a residual env of this ``ResidualWrapper.residual_config()``."""
+        if config.get("task") not in ("insertion", "full") or not config.get("accumulate"):
+            raise ValueError(f"{cls.NAME} needs an insertion or full-task residual with accumulate=True "
+                             f"(got task {config.get('task')!r}, accumulate={config.get('accumulate')})")  # fmt: skip
+        rule = cls(config["action_dims"], **kwargs)
+        rule.observation_space = residual_observation_space(2 * ARM_ACTION_DIM, bool(config.get("observe_forces")), True)
+        return rule
+
+
+class SlackWhileStraightening(PathRule):
     """Give the rim more slack while PSM2 straightens the shunt in the lumen.
 
     Why: at 14 mm the rim slips out of PSM1's jaw in the insertion's "straighten"
@@ -57,6 +81,7 @@ class SlackWhileStraightening:
     rim arm by a fraction of a millimetre.
     """
 
+    NAME = "slack_while_straightening"
     MEASURED_ON: dict[str, Any] = {
         "task": "insertion",
         "alpha": [0.15] + [0.0] * (2 * ARM_ACTION_DIM - 1),  # PSM1 x: up to 3.75 mm/s more
@@ -73,21 +98,9 @@ class SlackWhileStraightening:
             raise ValueError(f"slack_while_straightening drives PSM1's x (action {PSM1_X}); the residual acts on {dims}")
         if not -1.0 <= push <= 1.0:
             raise ValueError(f"push must lie in [-1, 1], got {push}")
-        self.n_action = len(dims)
+        super().__init__(dims)
         self.index = dims.index(PSM1_X)
         self.push, self.threshold = float(push), float(threshold)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(self.n_action,), dtype=np.float32)
-        self.observation_space: spaces.Box | None = None  # known once the residual is (from_residual_config)
-
-    @classmethod
-    def from_residual_config(cls, config: dict[str, Any], **kwargs: Any) -> "SlackWhileStraightening":
-        """The rule for a residual env of this ``ResidualWrapper.residual_config()``."""
-        if config.get("task") not in ("insertion", "full") or not config.get("accumulate"):
-            raise ValueError("slack_while_straightening needs an insertion or full-task residual with accumulate=True "
-                             f"(got task {config.get('task')!r}, accumulate={config.get('accumulate')})")  # fmt: skip
-        rule = cls(config["action_dims"], **kwargs)
-        rule.observation_space = residual_observation_space(2 * ARM_ACTION_DIM, bool(config.get("observe_forces")), True)
-        return rule
 
     def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
                 deterministic: bool = True) -> tuple[np.ndarray, Any]:  # fmt: skip
@@ -103,7 +116,7 @@ PSM2_TRANSLATION = (ARM_ACTION_DIM, ARM_ACTION_DIM + 1, ARM_ACTION_DIM + 2)
 """Action indices of PSM2's world-frame translation (the shunt arm)."""
 
 
-class SeatDeeperWhileScrewing:
+class SeatDeeperWhileScrewing(PathRule):
     """Screw a small shunt deeper into the lumen before it is released.
 
     Why: at 30 deg / 8 mm the scripted controller releases the shunt 10.5 mm below the
@@ -117,6 +130,7 @@ class SeatDeeperWhileScrewing:
     that way. It needs ``accumulate`` (the offset is what it reads and grows).
     """
 
+    NAME = "seat_deeper_while_screwing"
     MEASURED_ON: dict[str, Any] = {
         "task": "insertion",
         "alpha": [0.0] * ARM_ACTION_DIM + [0.15] * 3 + [0.0] * (ARM_ACTION_DIM - 3),  # PSM2 xyz: 3.75 mm/s
@@ -134,22 +148,9 @@ class SeatDeeperWhileScrewing:
                              f"the residual acts on {dims}")  # fmt: skip
         if not 0.0 < extra_depth <= PATH_OFFSET_LIMIT:
             raise ValueError(f"extra_depth must lie in (0, {PATH_OFFSET_LIMIT}] m (the path offset limit), got {extra_depth}")
-        self.n_action = len(dims)
+        super().__init__(dims)
         self.index = [dims.index(d) for d in PSM2_TRANSLATION]
         self.extra_depth, self.max_shunt_od, self.screw_rate = float(extra_depth), float(max_shunt_od), float(screw_rate)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(self.n_action,), dtype=np.float32)
-        self.observation_space: spaces.Box | None = None
-
-    @classmethod
-    def from_residual_config(cls, config: dict[str, Any], **kwargs: Any) -> "SeatDeeperWhileScrewing":
-        """The rule for a residual env of this ``ResidualWrapper.residual_config()``."""
-        if config.get("task") not in ("insertion", "full") or not config.get("accumulate"):
-            raise ValueError("seat_deeper_while_screwing needs an insertion or full-task residual with accumulate=True "
-                             f"(got task {config.get('task')!r}, accumulate={config.get('accumulate')})")  # fmt: skip
-        rule = cls(config["action_dims"], **kwargs)
-        rule.observe_forces = bool(config.get("observe_forces"))
-        rule.observation_space = residual_observation_space(2 * ARM_ACTION_DIM, rule.observe_forces, True)
-        return rule
 
     def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
                 deterministic: bool = True) -> tuple[np.ndarray, Any]:  # fmt: skip
@@ -167,7 +168,7 @@ class SeatDeeperWhileScrewing:
         return (action[0] if np.ndim(observation) == 1 else action), state
 
 
-DEMONSTRATIONS = {"slack_while_straightening": SlackWhileStraightening, "seat_deeper_while_screwing": SeatDeeperWhileScrewing}
+DEMONSTRATIONS: dict[str, type[PathRule]] = {rule.NAME: rule for rule in (SlackWhileStraightening, SeatDeeperWhileScrewing)}
 """Demonstration rules by the name ``avsi-train``'s ``demo_policy`` gives."""
 
 def make_demonstration(name: str, residual_config: dict[str, Any]):
@@ -177,7 +178,7 @@ def make_demonstration(name: str, residual_config: dict[str, Any]):
     return DEMONSTRATIONS[name].from_residual_config(residual_config)
 
 
-def demonstration_policy(name: str) -> tuple[SlackWhileStraightening, dict[str, Any]]:
+def demonstration_policy(name: str) -> tuple[PathRule, dict[str, Any]]:
     """The rule ``name`` and its residual metadata (its ``MEASURED_ON``), as a trained model
     and its ``best_model.json`` would be: what ``policies.loading`` wraps for ``avsi-eval``."""
     if name not in DEMONSTRATIONS:
@@ -186,4 +187,4 @@ def demonstration_policy(name: str) -> tuple[SlackWhileStraightening, dict[str, 
     return make_demonstration(name, residual), {"residual": residual}
 
 
-__all__ = ["DEMONSTRATIONS", "SeatDeeperWhileScrewing", "SlackWhileStraightening", "demonstration_policy", "make_demonstration"]
+__all__ = ["DEMONSTRATIONS", "PathRule", "SeatDeeperWhileScrewing", "SlackWhileStraightening", "demonstration_policy", "make_demonstration"]
