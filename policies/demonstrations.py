@@ -64,6 +64,16 @@ class PathRule:
         rule.observation_space = residual_observation_space(2 * ARM_ACTION_DIM, bool(config.get("observe_forces")), True)
         return rule
 
+    def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> tuple[np.ndarray, Any]:  # fmt: skip
+        """The residual for one observation or a batch (rows); SB3's signature."""
+        action = self.actions(np.array(observation, dtype=np.float64, ndmin=2))
+        return (action[0] if np.ndim(observation) == 1 else action), state
+
+    def actions(self, obs: np.ndarray) -> np.ndarray:
+        """The residual actions (rows, float32) for a batch of residual observations."""
+        raise NotImplementedError
+
 
 class SlackWhileStraightening(PathRule):
     """Give the rim more slack while PSM2 straightens the shunt in the lumen.
@@ -102,14 +112,11 @@ class SlackWhileStraightening(PathRule):
         self.index = dims.index(PSM1_X)
         self.push, self.threshold = float(push), float(threshold)
 
-    def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> tuple[np.ndarray, Any]:  # fmt: skip
-        """The residual for one observation or a batch (rows); SB3's signature."""
-        obs = np.array(observation, dtype=np.float64, ndmin=2)
+    def actions(self, obs: np.ndarray) -> np.ndarray:
         straightening = (obs[:, INSERTION_STAGE] > 0.5) & (obs[:, OBS_DIM + PSM1_X] < self.threshold)
         action = np.zeros((len(obs), self.n_action), dtype=np.float32)
         action[:, self.index] = np.where(straightening, self.push, 0.0)
-        return (action[0] if np.ndim(observation) == 1 else action), state
+        return action
 
 
 PSM2_TRANSLATION = (ARM_ACTION_DIM, ARM_ACTION_DIM + 1, ARM_ACTION_DIM + 2)
@@ -121,13 +128,17 @@ class SeatDeeperWhileScrewing(PathRule):
 
     Why: at 30 deg / 8 mm the scripted controller releases the shunt 10.5 mm below the
     rim plane, tilted with the vessel, and in about one trial in nine it tumbles in the
-    lumen (S). A screw descent of 8.5 mm instead of 4.5 mm kept more of them in
-    (185 against 175 of 200 paired trials, ``docs/scripted-variants/descent85_seed*.json``)
-    and left the other 8 mm cells as they were. This rule does the same as a residual:
+    lumen (S). A scripted screw descent of 8.5 mm instead of 4.5 mm looked like it kept
+    more of them in (185 against 178 of 200 paired trials, within chance: p = 0.23;
+    ``docs/scripted-variants/descent85_seed*.json``). This rule does the same as a residual:
     while PSM2 screws (its scripted rotation about the fitted rim normal exceeds
     ``screw_rate``, in the insertion stage) a shunt narrower than ``max_shunt_od``, it
     moves PSM2 along the rim's inward normal until its path offset has gone ``extra_depth``
     that way. It needs ``accumulate`` (the offset is what it reads and grows).
+
+    Measured (README, "Where the 30 deg / 8 mm Ss come from"): no gain, 174 against the
+    scripted controller's 178 of 200 at 30 deg / 8 mm. It stays as a tested starting point
+    for demonstrations on PSM2.
     """
 
     NAME = "seat_deeper_while_screwing"
@@ -152,10 +163,7 @@ class SeatDeeperWhileScrewing(PathRule):
         self.index = [dims.index(d) for d in PSM2_TRANSLATION]
         self.extra_depth, self.max_shunt_od, self.screw_rate = float(extra_depth), float(max_shunt_od), float(screw_rate)
 
-    def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> tuple[np.ndarray, Any]:  # fmt: skip
-        """The residual for one observation or a batch (rows); SB3's signature."""
-        obs = np.array(observation, dtype=np.float64, ndmin=2)
+    def actions(self, obs: np.ndarray) -> np.ndarray:
         normal = obs[:, slice(*OBS_LAYOUT["rim_normal"])]
         psm2_rotation = obs[:, OBS_DIM + ARM_ACTION_DIM + 3 : OBS_DIM + ARM_ACTION_DIM + 6]
         psm2_offset = obs[:, -3:] * FEATURE_SCALE  # the last path offset is PSM2's (cm -> m)
@@ -165,7 +173,7 @@ class SeatDeeperWhileScrewing(PathRule):
         push = screwing & (shunt_od < self.max_shunt_od) & (depth_gone < self.extra_depth)
         action = np.zeros((len(obs), self.n_action), dtype=np.float32)
         action[:, self.index] = np.where(push[:, None], -normal, 0.0)
-        return (action[0] if np.ndim(observation) == 1 else action), state
+        return action
 
 
 DEMONSTRATIONS: dict[str, type[PathRule]] = {rule.NAME: rule for rule in (SlackWhileStraightening, SeatDeeperWhileScrewing)}
