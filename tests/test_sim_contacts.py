@@ -66,3 +66,59 @@ def test_slide_force_limit_bounds_what_an_arm_can_push():
     assert d.actuator_force[act] == pytest.approx(-9.9)
     with pytest.raises(ValueError, match="psm2: translation_force_limit must be positive"):
         replace(base.psm2, translation_force_limit=0.0)
+
+
+
+def _released_shunt_hop(seed: int) -> tuple[float, dict]:
+    """Run a scripted 30 deg / 8 mm episode; returns how far (m) the released shunt's leading
+    end rose off the cup floor after first reaching it, sampled every control step (the
+    retract and the final settle included), and the episode's final info."""
+    import gymnasium as gym
+
+    import avsi_gym  # noqa: F401
+    from policies.scripted import ScriptedPolicy
+
+    env = gym.make("AVSI/ShuntInsertion-v0", shunt_od_mm=8.0, vessel_angle_deg=30.0, perception="oracle")
+    base = env.unwrapped
+    policy = ScriptedPolicy.for_env(env)
+    obs, _ = env.reset(seed=seed)
+    R, p0 = vessel_frame(base.scene)
+    sh, v = base.scene.shunt, base.scene.vessel
+    floor = v.lumen_depth - 1.0 * MM  # the leading end's centre rests 0.6 mm above the floor here
+    on_floor, hop = False, 0.0
+
+    def record() -> None:
+        nonlocal on_floor, hop
+        if base.sim.shunt_held:
+            return
+        T = base.sim.shunt_pose()
+        depth = -float((R.T @ (T[:3, 3] - (sh.length - sh.grip_offset) * T[:3, 2] - p0))[2])
+        on_floor = on_floor or depth > floor
+        if on_floor:
+            hop = max(hop, floor - depth)
+
+    step = base.sim.step  # the retract and the final settle step the sim outside env.step
+
+    def step_recording(n_substeps: int) -> None:
+        step(n_substeps)
+        record()
+
+    base.sim.step = step_recording
+    start, done = True, False
+    while not done:
+        action, _ = policy.predict(obs, episode_start=[start])
+        start = False
+        obs, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+    env.close()
+    return hop, info
+
+
+def test_a_released_shunt_comes_to_rest_on_the_cup_floor():
+    """The shunt's rigid contacts are a spring the 4 ms step follows (``RIGID_CONTACT_SOLREF``).
+    With the wall's far stiffer law on them, a released shunt never came to rest in the cup:
+    in this episode it hopped 3 mm off the floor, and such kicks drove shunts through the
+    vessel wall or out of the scene (all 12 S of a 100-trial scripted run at 30 deg / 8 mm)."""
+    hop, info = _released_shunt_hop(seed=3)
+    assert info["is_success"], info
+    assert hop < 1.0 * MM, f"the released shunt hopped {hop / MM:.1f} mm off the cup floor"

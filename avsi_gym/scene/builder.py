@@ -30,7 +30,25 @@ JAW_CENTRE_TO_TIPS = 3.0e-3
 """The tip frame sits at the jaw's grasp centre, this far above the finger tips."""
 FINGER_LENGTH = 8.0e-3
 CONTACT_SOLREF = "-2e7 -1e4"
-"""Direct (stiffness, damping) per unit mass for contacts, the grasp and the shunt weld."""
+"""Direct (stiffness, damping) per unit mass for the vessel wall's contacts, the grasp and the
+shunt weld: the wall's vertices weigh milligrams, and a softer law let the shunt sink 1.6 mm
+into the 1.5 mm wall."""
+
+
+RIGID_CONTACT_SOLREF = "-1e5 -632"
+"""Direct (stiffness, damping) per unit mass of contacts between rigid geoms: the shunt on
+the mount cup and the table. A critically damped spring with a 20 ms period, five physics
+steps, which the 4 ms step follows.
+
+The wall's law (:data:`CONTACT_SOLREF`) is a spring with a 1.4 ms period. On the shunt's
+rigid contacts it never let a released shunt come to rest in the cup: it hopped up to 5 mm
+off the floor, and now and then a kick drove it through the vessel wall or threw it out of
+the scene (all 12 S of a 100-trial scripted run at 30 deg / 8 mm). A shunt thrown at the
+cup wall at 0.8 m/s still stops within 1.2 mm (a time-constant law at two steps let it
+10 mm in; a stiffer 1e6 ended 1 of those 100 trials in S). Contacts of the shunt with the wall keep
+the wall's law: MuJoCo takes the element-wise minimum when either side's ``solref`` is
+direct.
+"""
 GRASP_RINGS = 2
 """A grasp can clamp the rim ring and the ring below it."""
 
@@ -284,11 +302,9 @@ def build_mjcf(spec: SceneSpec, irregularity: RimIrregularity | None = None) -> 
     <flag speculative="enable"/>
   </option>
   <default>
-    <!-- Direct stiffness (per unit mass) for every contact: MuJoCo scales the default
-         time-constant form by the tiny masses of the vertices and the shunt, which let
-         the shunt sink 1.6 mm into a 1.5 mm wall. One value for all geoms, since
-         contacts mix the two geoms' solref and mixing the two forms is meaningless. -->
-    <geom solref="{CONTACT_SOLREF}"/>
+    <!-- Rigid contacts are a spring the physics step follows (RIGID_CONTACT_SOLREF); the flex's own
+         contact element keeps the wall's direct law, which wins where the two meet. -->
+    <geom solref="{RIGID_CONTACT_SOLREF}"/>
   </default>
   <statistic extent="0.2" center="{_fmt(spec.vessel.rim_centre)}"/>
   <visual>
