@@ -16,7 +16,7 @@ The rules (:data:`DEMONSTRATIONS`):
 | name | arm, action | acts while | why |
 |---|---|---|---|
 | ``slack_while_straightening`` | PSM1 world x, -1 | PSM2 straightens the shunt | 14 mm rims slip out of PSM1's jaw then |
-| ``seat_deeper_while_screwing`` | PSM2 translation, along the rim's inward normal, up to 4 mm | PSM2 screws a shunt under 11 mm | the released 8 mm shunt tumbles in a 30 deg lumen |
+| ``seat_deeper_while_screwing`` | PSM2 translation, along the rim's inward normal, up to 4 mm | PSM2 screws a shunt under 11 mm | the released 8 mm shunt tumbled in a 30 deg lumen (a simulator fault, since fixed) |
 
 Each rule also names the residual it was measured on (its ``MEASURED_ON``), so
 ``avsi-eval table1 --policy demo:slack_while_straightening`` runs it on Table I
@@ -137,8 +137,10 @@ class SeatDeeperWhileScrewing(PathRule):
     that way. It needs ``accumulate`` (the offset is what it reads and grows).
 
     Measured (README, "Where the 30 deg / 8 mm Ss come from"): no gain, 174 against the
-    scripted controller's 178 of 200 at 30 deg / 8 mm. It stays as a tested starting point
-    for demonstrations on PSM2.
+    scripted controller's 178 of 200 at 30 deg / 8 mm. Those Ss were later found to be the
+    simulator's (the shunt's rigid contacts, since fixed: ``RIGID_CONTACT_SOLREF``), so
+    nothing was left for the rule to fix. It stays as a tested starting point for
+    demonstrations on PSM2.
     """
 
     NAME = "seat_deeper_while_screwing"

@@ -67,7 +67,7 @@ def test_scripted_no_dilation_small_shunt_succeeds_on_noisy_seeds():
 
 def test_scripted_large_shunt_succeeds_on_some_noisy_seeds():
     """14 mm at 0 deg with dilation and screw: the paper got 16/20; the simulation
-    gets about half (see the README), so at least one of four seeds must succeed."""
+    gets 82% (see the README), so at least one of four seeds must succeed."""
     cell = Cell("dilation_screw", 0, 14)
     results = [run_trial(cell, trial_seed(0, cell, i)) for i in range(4)]
     assert any(r.is_success for r in results), results
