@@ -165,7 +165,11 @@ def write_csv(rows: list[dict[str, Any]], path: Path) -> None:
 
 
 def _pct(rate: float | None) -> str:
-    return "–" if rate is None else f"{100 * rate:.0f}%"
+    """A whole percentage where it is one, else one decimal: 179/200 reads 89.5%, not 90%."""
+    if rate is None:
+        return "–"
+    percent = 100 * rate
+    return f"{percent:.0f}%" if abs(percent - round(percent)) < 1e-9 else f"{percent:.1f}%"
 
 
 def _secs(t: float | None) -> str:

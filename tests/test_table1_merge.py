@@ -75,3 +75,12 @@ def test_a_file_that_is_no_table_is_named(tmp_path: Path, capsys: pytest.Capture
     assert merge.main([str(bad), "--out", str(tmp_path / "pooled")]) == 2
     err = capsys.readouterr().err
     assert str(bad) in err and "not a table1.json" in err
+
+
+def test_a_rate_that_is_not_a_whole_percentage_keeps_its_decimal():
+    """179/200 is below a 90% target; the table must not print it as 90%."""
+    from eval.table1 import _pct
+
+    assert _pct(179 / 200) == "89.5%"
+    assert _pct(180 / 200) == "90%"
+    assert _pct(None) == "–"
