@@ -68,7 +68,6 @@ def test_slide_force_limit_bounds_what_an_arm_can_push():
         replace(base.psm2, translation_force_limit=0.0)
 
 
-
 def _released_shunt_hop(seed: int) -> tuple[float, dict]:
     """Run a scripted 30 deg / 8 mm episode; returns how far (m) the released shunt's leading
     end rose off the cup floor after first reaching it, sampled every control step (the

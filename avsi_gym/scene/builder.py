@@ -41,12 +41,12 @@ the mount cup and the table. A critically damped spring with a 20 ms period, fiv
 steps, which the 4 ms step follows.
 
 The wall's law (:data:`CONTACT_SOLREF`) is a spring with a 1.4 ms period. On the shunt's
-rigid contacts it never let a released shunt come to rest in the cup: it hopped up to 5 mm
-off the floor, and now and then a kick drove it through the vessel wall or threw it out of
-the scene (all 12 S of a 100-trial scripted run at 30 deg / 8 mm). A shunt thrown at the
-cup wall at 0.8 m/s still stops within 1.2 mm (a time-constant law at two steps let it
-10 mm in; a stiffer 1e6 ended 1 of those 100 trials in S). Contacts of the shunt with the wall keep
-the wall's law: MuJoCo takes the element-wise minimum when either side's ``solref`` is
+rigid contacts it never let a released shunt come to rest in the cup: it hopped 2-23 mm off
+the floor, and now and then a kick drove it through the vessel wall or threw it out of the
+scene (all 12 S of a 100-trial scripted run at 30 deg / 8 mm). A shunt thrown at the cup
+wall at 0.8 m/s still stops within 1.2 mm (a time-constant law at two steps let it 10 mm
+in; a stiffer 1e6 ended 1 of those 100 trials in S). Contacts of the shunt with the wall
+keep the wall's law: MuJoCo takes the element-wise minimum when either side's ``solref`` is
 direct.
 """
 GRASP_RINGS = 2
