@@ -10,8 +10,10 @@ Importing the package registers the environments::
 
 import os
 
-# Headless machines render through EGL; set before mujoco is first imported.
-os.environ.setdefault("MUJOCO_GL", "egl")
+# Headless machines render through EGL; set before mujoco is first imported. An empty
+# MUJOCO_GL (as `MUJOCO_GL= cmd` leaves it) counts as unset: mujoco would fail on it.
+if not os.environ.get("MUJOCO_GL"):
+    os.environ["MUJOCO_GL"] = "egl"
 
 from gymnasium.envs.registration import register  # noqa: E402
 

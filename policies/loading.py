@@ -8,9 +8,9 @@ returns the *total* action. So ``eval.trial`` runs every policy on the plain
 ``AVSI/ShuntInsertion-v0`` env, and a scripted policy and a model are
 interchangeable wherever ``predict`` is called.
 
-What the model needs besides its weights (``alpha``, the task it was trained on)
-is read from a JSON file beside it: ``<stem>.json`` (``best_model.json`` next to
-``best_model.zip``), else ``config.json`` in its folder or the folder above
+What the model needs besides its weights (``alpha``, the task it was trained on,
+its ``deadband``) is read from a JSON file beside it: ``<stem>.json``
+(``best_model.json`` next to ``best_model.zip``), else ``config.json`` in its folder or the folder above
 (``runs/NAME/config.json`` for checkpoints). Without one (an RL Zoo model) the
 defaults apply: the insertion task and its default alpha, with a warning.
 
@@ -38,6 +38,8 @@ from policies.residual import (
     N_FORCES,
     N_OFFSET_AXES,
     PathOffsets,
+    apply_deadband,
+    check_deadband,
     compose,
     default_alpha,
     expand_residual,
@@ -206,6 +208,10 @@ class ResidualModelPolicy:
         base_config = replace(ScriptedConfig(**trained), dilate=config.dilate, screw=config.screw) if config else ScriptedConfig(**trained)
         self.scripted = ScriptedPolicy.for_env(env, base_config)
         self.path = PathOffsets.for_env(env, n_model // ARM_ACTION_DIM) if accumulate else None
+        try:
+            self.deadband = check_deadband(residual.get("deadband", 0.0))
+        except (TypeError, ValueError) as exc:
+            raise PolicyLoadError(f"{self.source}: {exc}") from None
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         obs = np.asarray(observation, dtype=np.float64)
@@ -224,6 +230,7 @@ class ResidualModelPolicy:
             forces = np.array([self.read_forces()])
         res_obs = residual_observation(batch, base[:, self.dims], forces, offsets)
         residual, _ = self.model.predict(res_obs, deterministic=deterministic)
+        residual = apply_deadband(np.clip(residual, -1.0, 1.0), self.deadband)
         residual = expand_residual(residual, self.action_dims, self.alpha.size)
         active = np.array([ObsView(o).stage_name in TASK_STAGES[self.task] for o in batch])
         # Outside its stages the model adds nothing, and an accumulated path offset stays put.

@@ -239,6 +239,25 @@ def expand_residual(residual: np.ndarray, dims: np.ndarray, n_action: int) -> np
     return full
 
 
+def apply_deadband(residual: np.ndarray, deadband: float) -> np.ndarray:
+    """``residual`` with every entry whose magnitude is below ``deadband`` set to exactly 0 (float32).
+
+    Why: an actor's output is never exactly 0 (SAC's is the tanh of a learned mean),
+    so a residual that has learned "nothing to correct here" still moves the arms by
+    a hair, and near the shunt's release such hairs change outcomes either way. Inside
+    the deadband the scripted controller runs alone, bit for bit."""
+    r = np.asarray(residual, dtype=np.float32)
+    return np.where(np.abs(r) < deadband, np.float32(0.0), r).astype(np.float32) if deadband > 0 else r
+
+
+def check_deadband(deadband: float) -> float:
+    """``deadband`` as a float, or ``ValueError`` when it is not in [0, 1)."""
+    value = float(deadband)
+    if not 0.0 <= value < 1.0:  # NaN fails too
+        raise ValueError(f"deadband must lie in [0, 1) (a residual's magnitude below which it is 0), got {deadband!r}")
+    return value
+
+
 def compose(base: np.ndarray, residual: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     """The total action ``clip(base + alpha * clip(residual, -1, 1), -1, 1)`` (float32)."""
     res = np.clip(np.asarray(residual, dtype=np.float32), -1.0, 1.0)
@@ -265,7 +284,9 @@ class ResidualWrapper(gym.Wrapper):
     `alpha` defaults to 0.2 for the translation and rotation entries and 0 for the
     jaw of each arm (`policies.residual.ARM_ALPHA`), except that on the insertion
     task PSM1, which holds the stretched rim, stays scripted (`INSERTION_ALPHA`).
-    NaN or infinite residuals raise `ValueError`.
+    NaN or infinite residuals raise `ValueError`. With `deadband=d > 0`, residual
+    entries of magnitude below `d` count as exactly 0 (`apply_deadband`): a learned
+    actor never outputs an exact 0, and inside the deadband the baseline runs unchanged.
 
     With `accumulate=True` the translation entries instead move the scripted
     *path* (`PathOffsets`): the controller is shown each tip at its measured
@@ -316,7 +337,7 @@ class ResidualWrapper(gym.Wrapper):
     | key               | meaning |
     |-------------------|---------|
     | `base_action`     | the scripted action applied this step (float32, before the residual) |
-    | `residual_action` | the residual as given, clipped to [-1, 1] |
+    | `residual_action` | the residual applied: as given, clipped to [-1, 1], 0 inside the `deadband` |
     | `total_action`    | what the base env received |
     | `reward_terms`    | the shaped reward's terms (`success`, `progress`, `strain`, `time`, `slip`, `total`, `potential`); present in both reward modes |
     | `sparse_reward`   | the base env's own reward |
@@ -337,11 +358,13 @@ class ResidualWrapper(gym.Wrapper):
     | `compact_action`  | False    | act only on the dimensions with `alpha > 0` |
     | `ablation_fraction` | 0.0    | share of episodes that are one of Table I's ablations (above) |
     | `accumulate`      | False    | translation residuals add up into a path offset (above) |
+    | `deadband`        | 0.0      | residual entries below this magnitude count as 0 (above) |
 
     ## Version history
     * v0: initial release (relative, centimetre observation; slip penalty; PSM1 scripted in insertion).
       `observe_forces`, `compact_action`, `ablation_fraction` and `accumulate` added later, off
-      by default (the default observation, action and episodes are unchanged).
+      by default (the default observation, action and episodes are unchanged). `deadband`
+      added later, 0 by default (no change).
     """
 
     def __init__(
@@ -355,8 +378,10 @@ class ResidualWrapper(gym.Wrapper):
         compact_action: bool = False,
         ablation_fraction: float = 0.0,
         accumulate: bool = False,
+        deadband: float = 0.0,
     ) -> None:
         super().__init__(env)
+        self.deadband = check_deadband(deadband)
         if reward not in REWARD_MODES:
             raise ValueError(f"reward must be one of {REWARD_MODES}, got {reward!r}")
         base = env.unwrapped
@@ -426,6 +451,7 @@ class ResidualWrapper(gym.Wrapper):
         if not np.isfinite(res).all():
             raise ValueError(f"residual action contains NaN or infinite values at {np.flatnonzero(~np.isfinite(res)).tolist()}")
         base = self._base_action
+        res = apply_deadband(np.clip(res, -1.0, 1.0), self.deadband)
         full = expand_residual(res, self.action_dims, self.n_action)
         total = self.path.compose(base, full, self.alpha)[0] if self.path is not None else compose(base, full, self.alpha)
         obs, sparse, terminated, truncated, info = self.env.step(total)
@@ -434,7 +460,7 @@ class ResidualWrapper(gym.Wrapper):
         info = {
             **info,
             "base_action": base.copy(),
-            "residual_action": np.clip(res, -1.0, 1.0),
+            "residual_action": res,
             "total_action": total,
             "reward_terms": terms,
             "sparse_reward": float(sparse),
@@ -453,6 +479,7 @@ class ResidualWrapper(gym.Wrapper):
             "action_dims": self.action_dims.tolist(),
             "ablation_fraction": self.ablation_fraction,
             "accumulate": self.accumulate,
+            "deadband": self.deadband,
         }
 
 
@@ -477,6 +504,7 @@ def make_residual_env(
     compact_action: bool = False,
     ablation_fraction: float = 0.0,
     accumulate: bool = False,
+    deadband: float = 0.0,
     **env_kwargs: Any,
 ) -> ResidualWrapper:
     """Entry point of the registered residual ids: ``gym.make(base_id, **env_kwargs)`` wrapped.
@@ -489,7 +517,8 @@ def make_residual_env(
     # The outer gym.make checks the wrapper; checking the base env too would only repeat it.
     env = gym.make(base_id, disable_env_checker=True, **env_kwargs)
     return ResidualWrapper(
-        env, alpha, scripted_config, reward, reward_weights, observe_forces, compact_action, ablation_fraction, accumulate
+        env, alpha, scripted_config, reward, reward_weights, observe_forces, compact_action, ablation_fraction, accumulate,
+        deadband,
     )
 
 
@@ -534,6 +563,8 @@ __all__ = [
     "RESIDUAL_BASES",
     "ResidualWrapper",
     "active_dims",
+    "apply_deadband",
+    "check_deadband",
     "compose",
     "expand_residual",
     "make_residual_env",

@@ -97,6 +97,21 @@ def test_render_modes(mode):
     env.close()
 
 
+def test_an_empty_mujoco_gl_renders_through_egl_as_an_unset_one():
+    """`MUJOCO_GL= cmd` sets the variable to ''; importing avsi_gym must still pick EGL."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import avsi_gym, gymnasium as gym, os; "
+            "env = gym.make('AVSI/Dilation-v0', perception='oracle', render_mode='rgb_array', width=96, height=64); "
+            "env.reset(seed=0); print(os.environ['MUJOCO_GL'], env.render().shape)")  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", code], env={**os.environ, "MUJOCO_GL": ""},
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split() == ["egl", "(64,", "96,", "3)"]
+
+
 def test_render_follows_the_new_model_after_reset():
     env = make("AVSI/ShuntInsertion-v0", render_mode="rgb_array", **SMALL)
     env.reset(seed=0)

@@ -563,6 +563,40 @@ def test_accumulating_model_loads_replays_its_path_offsets_and_is_refused_with_w
         load_policy(path, env)
 
 
+def test_a_deadband_makes_small_residuals_exactly_the_baseline_and_travels_with_the_model(tmp_path, baseline):
+    """Residual entries under the deadband are 0 in the wrapper and in a loaded model (its
+    metadata carries the deadband); larger ones pass unchanged; a bad deadband is refused."""
+    residual = gym.make("AVSI/DilationResidual-v0", deadband=0.05, **ORACLE)
+    small = np.array([0.04, -0.049, 0.0, 0.03, -0.01, 0.02, 0.0], np.float32)
+    assert_same_episode(baseline, residual_episode(residual, SEED, lambda obs: small))
+    _, info = residual.reset(seed=SEED)
+    mixed = np.array([0.04, -0.5, 0.05, 2.0, 0.0, 0.0, 0.0], np.float32)
+    _, _, _, _, info = residual.step(mixed)
+    np.testing.assert_array_equal(info["residual_action"], np.float32([0.0, -0.5, 0.05, 1.0, 0.0, 0.0, 0.0]))
+    hp = train_residual.load_hyperparams("sac", "AVSI/DilationResidual-v0")
+    hp.algo_kwargs.update(buffer_size=100, policy_kwargs="dict(net_arch=[16])")
+    model = train_residual.create_model("sac", residual, hp, seed=0)
+    with torch.no_grad():
+        model.actor.mu.bias.fill_(float(np.arctanh(0.03)))  # a steady stray output of 0.03, as a clone's
+    path = tmp_path / "stray.zip"
+    model.save(path)
+    meta = {"algo": "sac", "residual": residual.get_wrapper_attr("residual_config")()}
+    assert meta["residual"]["deadband"] == 0.05
+    path.with_suffix(".json").write_text(json.dumps(meta))
+    env = gym.make("AVSI/Dilation-v0", **ORACLE)
+    scripted = run_episode(env, make_policy("scripted", env, "dilation_screw"), seed=SEED)
+    assert run_episode(env, make_policy(str(path), env, "dilation_screw"), seed=SEED) == scripted
+    # Without the deadband the same stray output moves the arm: the test can fail.
+    path.with_suffix(".json").write_text(json.dumps({**meta, "residual": {**meta["residual"], "deadband": 0.0}}))
+    assert run_episode(env, make_policy(str(path), env, "dilation_screw"), seed=SEED) != scripted
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="deadband"):
+            gym.make("AVSI/DilationResidual-v0", deadband=bad, **ORACLE)
+    path.with_suffix(".json").write_text(json.dumps({**meta, "residual": {**meta["residual"], "deadband": 2}}))
+    with pytest.raises(PolicyLoadError, match=r"stray\.zip.*deadband"):
+        load_policy(path, env)
+
+
 def test_bad_model_files_give_clear_errors(tmp_path, zero_model):
     env = gym.make("AVSI/Dilation-v0", **ORACLE)
     with pytest.raises(FileNotFoundError, match="missing.zip"):
