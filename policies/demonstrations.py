@@ -16,6 +16,7 @@ The rules (:data:`DEMONSTRATIONS`):
 | name | arm, action | acts while | why |
 |---|---|---|---|
 | ``slack_while_straightening`` | PSM1 world x, -1 | PSM2 straightens the shunt | 14 mm rims slip out of PSM1's jaw then |
+| ``slack_for_wide_shunts`` | PSM1 world x, -1 | as above, with shunts over 11 mm only | the same slips, without touching 8 mm rims, which are not at risk |
 | ``seat_deeper_while_screwing`` | PSM2 translation, along the rim's inward normal, up to 4 mm | PSM2 screws a shunt under 11 mm | the released 8 mm shunt tumbled in a 30 deg lumen (a simulator fault, since fixed) |
 
 Each rule also names the residual it was measured on (its ``MEASURED_ON``), so
@@ -119,6 +120,48 @@ class SlackWhileStraightening(PathRule):
         return action
 
 
+class SlackForWideShunts(SlackWhileStraightening):
+    """:class:`SlackWhileStraightening` for wide shunts only.
+
+    Why: the slack helps where the rim slips, and only there.
+
+    - Traced at 0 deg / 14 mm, the rim slips out of PSM1's jaw at the end of the straighten
+      or early in the screw, when PSM2's jammed shunt drags it and PSM1's load climbs
+      through 5-7 N to the jaw's hold (7 N).
+    - With an 8 mm shunt, PSM1's load in the straighten stays under about 4.1 N (4.7 N in
+      one dilation-only trial of 40; 4.2-6.8 N at 14 mm), and easing it there only perturbs
+      trials that succeed.
+
+    So the rule pushes (``push`` on PSM1's x, in the insertion stage) while the scripted
+    controller eases PSM1 (its x command below ``threshold``), as the plain rule does, and
+    only for a shunt wider than ``min_shunt_od`` metres. For narrower shunts it adds exactly
+    nothing. More slack is not better: the plain rule at twice the rate (``alpha`` 0.3) made
+    36 rims of 100 slip instead of 6 (README, "Residual RL").
+
+    The shunt's size gates it, not PSM1's load, though the load is what puts a rim at risk:
+    rules on load thresholds (ease from 4.2 N, or whenever over 5.5 N) did as well or a
+    little better on dev seeds, but SAC's actor, cloned from 18 episodes, imitated them
+    badly (it eased at 3.6 N and not at 4.8 N); a size it reads as 0.8 or 1.4 cm it imitates.
+    """
+
+    NAME = "slack_for_wide_shunts"
+    MEASURED_ON: dict[str, Any] = {**SlackWhileStraightening.MEASURED_ON, "observe_forces": True}
+    """As the plain slack rule's, with the grip forces observed (as the shipped model's were)."""
+
+    def __init__(self, action_dims: Sequence[int], push: float = -1.0, threshold: float = -0.05,
+                 min_shunt_od: float = 11.0e-3) -> None:  # fmt: skip
+        super().__init__(action_dims, push, threshold)
+        if not min_shunt_od > 0.0:
+            raise ValueError(f"min_shunt_od must be positive (m), got {min_shunt_od}")
+        self.min_shunt_od = float(min_shunt_od)
+
+    def actions(self, obs: np.ndarray) -> np.ndarray:
+        wide = obs[:, OBS_LAYOUT["shunt_od"][0]] * FEATURE_SCALE > self.min_shunt_od
+        action = super().actions(obs)
+        action[~wide] = 0.0
+        return action
+
+
 PSM2_TRANSLATION = (ARM_ACTION_DIM, ARM_ACTION_DIM + 1, ARM_ACTION_DIM + 2)
 """Action indices of PSM2's world-frame translation (the shunt arm)."""
 
@@ -178,7 +221,9 @@ class SeatDeeperWhileScrewing(PathRule):
         return action
 
 
-DEMONSTRATIONS: dict[str, type[PathRule]] = {rule.NAME: rule for rule in (SlackWhileStraightening, SeatDeeperWhileScrewing)}
+DEMONSTRATIONS: dict[str, type[PathRule]] = {
+    rule.NAME: rule for rule in (SlackWhileStraightening, SlackForWideShunts, SeatDeeperWhileScrewing)
+}
 """Demonstration rules by the name ``avsi-train``'s ``demo_policy`` gives."""
 
 def make_demonstration(name: str, residual_config: dict[str, Any]):
@@ -197,4 +242,12 @@ def demonstration_policy(name: str) -> tuple[PathRule, dict[str, Any]]:
     return make_demonstration(name, residual), {"residual": residual}
 
 
-__all__ = ["DEMONSTRATIONS", "PathRule", "SeatDeeperWhileScrewing", "SlackWhileStraightening", "demonstration_policy", "make_demonstration"]
+__all__ = [
+    "DEMONSTRATIONS",
+    "PathRule",
+    "SeatDeeperWhileScrewing",
+    "SlackForWideShunts",
+    "SlackWhileStraightening",
+    "demonstration_policy",
+    "make_demonstration",
+]

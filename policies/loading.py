@@ -49,12 +49,15 @@ from policies.residual import (
 from policies.scripted import ScriptedConfig, ScriptedPolicy, episode_starts
 
 SHIPPED_MODELS: dict[str, Path] = {
-    "residual": Path(__file__).with_name("weights") / "residual_slack_sac.zip",
+    "residual": Path(__file__).with_name("weights") / "residual_wide_sac.zip",
+    "residual_v1": Path(__file__).with_name("weights") / "residual_slack_sac.zip",
     "residual_v0": Path(__file__).with_name("weights") / "residual_insertion_sac.zip",
 }
 """Names of the models shipped with the package -> their files: ``residual``, SAC's actor
-cloned from ``policies.demonstrations``' slack rule (PSM1's path, README "Residual RL");
-``residual_v0``, the first release's SAC residual on PSM2."""
+cloned from ``policies.demonstrations``' slack rule for wide shunts (``slack_for_wide_shunts``,
+PSM1's path, a deadband of 0.1; README "Residual RL"); ``residual_v1``, the previous release's, cloned
+from the ungated rule (``slack_while_straightening``); ``residual_v0``, the first release's
+SAC residual on PSM2."""
 DEMO_PREFIX = "demo:"
 """``demo:NAME`` is the hand-written residual NAME of ``policies.demonstrations`` (e.g.
 ``demo:slack_while_straightening``), run like a trained model."""

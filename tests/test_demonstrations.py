@@ -14,15 +14,18 @@ import numpy as np
 import pytest
 
 from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT
+from eval.trial import run_episode
 from policies.demonstrations import (
     INSERTION_STAGE,
     PSM2_TRANSLATION,
     SeatDeeperWhileScrewing,
+    SlackForWideShunts,
     SlackWhileStraightening,
     make_demonstration,
 )
 from policies.loading import PolicyLoadError, load_policy
 from policies.residual import ResidualWrapper, zero_output_layer
+from policies.scripted import ScriptedPolicy
 from train import residual as train_residual
 
 PSM1_X_ONLY = [0.15] + [0.0] * 13
@@ -89,6 +92,37 @@ def test_rule_gives_the_rim_slack_in_a_real_episode_and_runs_in_eval_as_a_model_
     assert psm1_offset_x < -1e-3  # eased by millimetres along world -x, as the scripted relax
     with pytest.raises(PolicyLoadError, match="unknown demonstration 'nope'"):
         load_policy("demo:nope", plain)
+
+
+def test_wide_shunt_rule_pushes_while_psm1_eases_and_only_for_wide_shunts():
+    rule = make_demonstration("slack_for_wide_shunts", SlackForWideShunts.MEASURED_ON)
+    rng = np.random.default_rng(1)
+    obs = observations(2000)
+    obs = np.concatenate([obs[:, : OBS_DIM + 14], rng.uniform(0.0, 0.8, size=(2000, 2)), obs[:, OBS_DIM + 14 :]], axis=1)
+    obs[:, OBS_LAYOUT["shunt_od"][0]] = rng.choice([0.8, 1.4], size=2000)  # cm: 8 or 14 mm
+    assert obs.shape[1:] == rule.observation_space.shape  # it sees the grip forces, as the shipped model
+    action, _ = rule.predict(obs)
+    wide = obs[:, OBS_LAYOUT["shunt_od"][0]] > 1.1
+    easing = (obs[:, INSERTION_STAGE] == 1.0) & (obs[:, OBS_DIM] < -0.05)
+    np.testing.assert_array_equal(action[:, 0], np.where(wide & easing, -1.0, 0.0))
+    assert (wide & easing).any() and (~wide & easing).any()
+    with pytest.raises(ValueError, match="min_shunt_od"):
+        SlackForWideShunts([0], min_shunt_od=0.0)
+
+
+@pytest.mark.parametrize("shunt_od_mm", [8, 14])
+def test_wide_shunt_rule_leaves_an_8mm_trial_to_the_scripted_controller(shunt_od_mm):
+    """With an 8 mm shunt the rule's trial is the scripted one, bit for bit; with a 14 mm
+    one it eases the rim."""
+    env = gym.make("AVSI/ShuntInsertion-v0", shunt_od_mm=shunt_od_mm, perception="oracle")
+    scripted = run_episode(env, ScriptedPolicy.for_env(env), seed=5)
+    policy = load_policy("demo:slack_for_wide_shunts", env)
+    loaded = run_episode(env, policy, seed=5)
+    env.close()
+    if shunt_od_mm == 8:
+        assert loaded == scripted
+    else:
+        assert loaded != scripted and policy.path.flat()[0, 0] < -0.5e-3  # eased by over 0.5 mm along world -x
 
 
 def screwing_observations(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

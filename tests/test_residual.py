@@ -651,9 +651,10 @@ def test_the_shipped_residuals_load_with_their_training_metadata(name):
     env = gym.make("AVSI/ShuntInsertion-v0", **ORACLE)
     policy = load_policy(name, env)
     assert SHIPPED_MODELS[name].is_file() and policy.task == "insertion"
-    if name == "residual":  # PSM1's pull axis, on its path, seeing the grip forces
+    if name in ("residual", "residual_v1"):  # PSM1's pull axis, on its path, seeing the grip forces
         np.testing.assert_array_equal(policy.alpha, np.float32([0.15] + [0.0] * 13))
         assert policy.path is not None and policy.read_forces is not None
+        assert policy.deadband == (0.1 if name == "residual" else 0.0)
     else:
         np.testing.assert_array_equal(policy.alpha, np.float32(INSERTION_ALPHA))
     obs, _ = env.reset(seed=SEED)
