@@ -141,7 +141,8 @@ class SlackForWideShunts(SlackWhileStraightening):
     The shunt's size gates it, not PSM1's load, though the load is what puts a rim at risk:
     rules on load thresholds (ease from 4.2 N, or whenever over 5.5 N) did as well or a
     little better on dev seeds, but SAC's actor, cloned from 18 episodes, imitated them
-    badly (it eased at 3.6 N and not at 4.8 N); a size it reads as 0.8 or 1.4 cm it imitates.
+    badly (it pushed at 3.5-4.2 N, where they do not); a size it reads as 0.8 or 1.4 cm it
+    imitates.
     """
 
     NAME = "slack_for_wide_shunts"
