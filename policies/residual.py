@@ -247,7 +247,7 @@ def apply_deadband(residual: np.ndarray, deadband: float) -> np.ndarray:
     a hair, and near the shunt's release such hairs change outcomes either way. Inside
     the deadband the scripted controller runs alone, bit for bit."""
     r = np.asarray(residual, dtype=np.float32)
-    return np.where(np.abs(r) < deadband, np.float32(0.0), r).astype(np.float32) if deadband > 0 else r
+    return np.where(np.abs(r) < deadband, np.float32(0.0), r)
 
 
 def check_deadband(deadband: float) -> float:

@@ -35,16 +35,20 @@ def main() -> None:
     from avsi_gym.motion import ARM_ACTION_DIM
     from eval.trial import TABLE1_CELLS, trial_seed
     from policies.demonstrations import INSERTION_STAGE, make_demonstration
-    from policies.loading import _load_model, read_metadata
+    from policies.loading import load_policy, read_metadata
     from policies.residual import FORCE_SCALE, ResidualWrapper, apply_deadband
 
-    cell = {c.key: c for c in TABLE1_CELLS}[args.cell]
-    residual = read_metadata(args.model)["residual"]
-    model = _load_model(args.model, None)
-    deadband = float(residual.get("deadband", 0.0))
+    cells = {c.key: c for c in TABLE1_CELLS}
+    if args.cell not in cells:
+        parser.error(f"--cell must be one of {', '.join(cells)}")
+    cell = cells[args.cell]
+    meta = read_metadata(args.model)
+    residual = meta.get("residual", meta)  # as policies.loading reads it
     load_index = OBS_DIM + 2 * ARM_ACTION_DIM
     for i in range(args.trials):
         base = gym.make("AVSI/ShuntInsertion-v0", shunt_od_mm=cell.shunt_od_mm, vessel_angle_deg=cell.vessel_angle_deg)
+        policy = load_policy(args.model, base)  # checks the model against its metadata; cached per file
+        model, deadband = policy.model, policy.deadband
         env = ResidualWrapper(base, alpha=residual["alpha"], compact_action=True, accumulate=residual["accumulate"],
                               observe_forces=residual["observe_forces"])  # fmt: skip
         rule = make_demonstration(args.rule, env.residual_config())

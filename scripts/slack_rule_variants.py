@@ -5,9 +5,9 @@
 
 Runs the first ``--trials`` trial seeds of ``--seed`` (as ``avsi-eval table1 --seed``; the
 README's choices used seed 7, which Table I never uses) of one cell with the U-Net perception,
-on 2 worker processes, and prints one JSON line: successes, D and S, the failed trials, the
-largest PSM1 grip load seen while the scripted controller eases PSM1 (the rule's window), and
-in how many trials a load-gated variant pushed. Each variant is
+on 2 worker processes (a progress bar on stderr), and prints one JSON line: successes, D and S,
+the failed trials, the largest PSM1 grip load seen while the scripted controller eases PSM1 (the
+rule's window), and in how many trials a load-gated variant pushed. Each variant is
 :class:`policies.demonstrations.SlackWhileStraightening` (a full push on PSM1's x, on its
 accumulated path, while the scripted PSM1 x command is below -0.05 in the insertion) with:
 
@@ -33,6 +33,7 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
 import numpy as np
+from tqdm import tqdm
 
 VARIANTS: dict[str, dict] = {
     "plain": {"alpha": 0.15},
@@ -119,7 +120,8 @@ def main() -> None:
     seeds = [trial_seed(args.seed, cells[args.cell], i) for i in range(args.trials)]
     start = time.perf_counter()
     with ProcessPoolExecutor(2, mp_context=get_context("spawn")) as pool:
-        results = list(pool.map(run_one, [args.variant] * len(seeds), [args.cell] * len(seeds), seeds))
+        jobs = pool.map(run_one, [args.variant] * len(seeds), [args.cell] * len(seeds), seeds)
+        results = list(tqdm(jobs, total=len(seeds), desc=f"{args.variant} {args.cell}", unit="trial"))
     fails = [[i, mode] for i, (ok, mode, _, _) in enumerate(results) if not ok]
     print(json.dumps({
         "variant": args.variant, "cell": args.cell, "seed": args.seed, "trials": args.trials,
