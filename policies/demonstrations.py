@@ -17,6 +17,7 @@ The rules (:data:`DEMONSTRATIONS`):
 |---|---|---|---|
 | ``slack_while_straightening`` | PSM1 world x, -1 | PSM2 straightens the shunt | 14 mm rims slip out of PSM1's jaw then |
 | ``slack_for_wide_shunts`` | PSM1 world x, -1 | as above, with shunts over 11 mm only | the same slips, without touching 8 mm rims, which are not at risk |
+| ``slack_for_wide_screw`` | PSM1 world x, -1 | as above, when the controller's plan (observed) has the screw | the slips come with the screw; without one the slack only moves failures |
 | ``seat_deeper_while_screwing`` | PSM2 translation, along the rim's inward normal, up to 4 mm | PSM2 screws a shunt under 11 mm | the released 8 mm shunt tumbled in a 30 deg lumen (a simulator fault, since fixed) |
 
 Each rule also names the residual it was measured on (its ``MEASURED_ON``), so
@@ -34,7 +35,7 @@ from gymnasium import spaces
 
 from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT, STAGES
 from avsi_gym.motion import ARM_ACTION_DIM
-from policies.residual import FEATURE_SCALE, PATH_OFFSET_LIMIT, residual_observation_space
+from policies.residual import FEATURE_SCALE, PATH_OFFSET_LIMIT, PLAN_FIELDS, plan_index, residual_observation_space
 
 PSM1_X = 0
 """Action index of PSM1's world-x translation (the rim arm's pull axis)."""
@@ -54,6 +55,7 @@ class PathRule:
         self.n_action = len(action_dims)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.n_action,), dtype=np.float32)
         self.observation_space: spaces.Box | None = None  # known once the residual is (from_residual_config)
+        self.observe_forces = self.observe_plan = False
 
     @classmethod
     def from_residual_config(cls, config: dict[str, Any], **kwargs: Any):
@@ -62,7 +64,8 @@ class PathRule:
             raise ValueError(f"{cls.NAME} needs an insertion or full-task residual with accumulate=True "
                              f"(got task {config.get('task')!r}, accumulate={config.get('accumulate')})")  # fmt: skip
         rule = cls(config["action_dims"], **kwargs)
-        rule.observation_space = residual_observation_space(2 * ARM_ACTION_DIM, bool(config.get("observe_forces")), True)
+        rule.observe_forces, rule.observe_plan = bool(config.get("observe_forces")), bool(config.get("observe_plan"))
+        rule.observation_space = residual_observation_space(2 * ARM_ACTION_DIM, rule.observe_forces, True, rule.observe_plan)
         return rule
 
     def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
@@ -163,6 +166,37 @@ class SlackForWideShunts(SlackWhileStraightening):
         return action
 
 
+class SlackForWideScrew(SlackForWideShunts):
+    """:class:`SlackForWideShunts` only when the controller will screw the shunt.
+
+    Why: the slack is there for the screw. The rim slips when PSM2 turns a jammed wide shunt
+    and drags it, and the eased rim lets the screw seat it. Without a screw (Table I's
+    "Dilation only") the slack changed which 14 mm trials failed, not how many: with the
+    shipped ``slack_for_wide_shunts`` clone, 6 trials gained and 9 lost of 200 (README,
+    "Residual RL"), D down from 11 to 6, S up from 172 to 180. A residual cannot tell the
+    two experiments apart from the scene (the straighten is the same), so this rule needs
+    the controller's plan in its observation (``observe_plan``) and pushes only when the
+    plan has the screw.
+    """
+
+    NAME = "slack_for_wide_screw"
+    MEASURED_ON: dict[str, Any] = {**SlackForWideShunts.MEASURED_ON, "observe_plan": True}
+    """As ``slack_for_wide_shunts``'s, with the controller's plan observed."""
+
+    @classmethod
+    def from_residual_config(cls, config: dict[str, Any], **kwargs: Any):
+        rule = super().from_residual_config(config, **kwargs)
+        if not rule.observe_plan:
+            raise ValueError(f"{cls.NAME} needs a residual that observes the controller's plan (observe_plan=True)")
+        rule.screw_index = plan_index(2 * ARM_ACTION_DIM, rule.observe_forces) + PLAN_FIELDS.index("screw")
+        return rule
+
+    def actions(self, obs: np.ndarray) -> np.ndarray:
+        action = super().actions(obs)
+        action[obs[:, self.screw_index] < 0.5] = 0.0
+        return action
+
+
 PSM2_TRANSLATION = (ARM_ACTION_DIM, ARM_ACTION_DIM + 1, ARM_ACTION_DIM + 2)
 """Action indices of PSM2's world-frame translation (the shunt arm)."""
 
@@ -223,7 +257,7 @@ class SeatDeeperWhileScrewing(PathRule):
 
 
 DEMONSTRATIONS: dict[str, type[PathRule]] = {
-    rule.NAME: rule for rule in (SlackWhileStraightening, SlackForWideShunts, SeatDeeperWhileScrewing)
+    rule.NAME: rule for rule in (SlackWhileStraightening, SlackForWideShunts, SlackForWideScrew, SeatDeeperWhileScrewing)
 }
 """Demonstration rules by the name ``avsi-train``'s ``demo_policy`` gives."""
 
@@ -247,6 +281,7 @@ __all__ = [
     "DEMONSTRATIONS",
     "PathRule",
     "SeatDeeperWhileScrewing",
+    "SlackForWideScrew",
     "SlackForWideShunts",
     "SlackWhileStraightening",
     "demonstration_policy",

@@ -37,27 +37,31 @@ from avsi_gym.motion import ARM_ACTION_DIM
 from policies.residual import (
     N_FORCES,
     N_OFFSET_AXES,
+    PLAN_FIELDS,
     PathOffsets,
     apply_deadband,
     check_deadband,
     compose,
     default_alpha,
     expand_residual,
+    plan_features,
     residual_alpha,
     residual_observation,
 )
 from policies.scripted import ScriptedConfig, ScriptedPolicy, episode_starts
 
 SHIPPED_MODELS: dict[str, Path] = {
-    "residual": Path(__file__).with_name("weights") / "residual_wide_sac.zip",
+    "residual": Path(__file__).with_name("weights") / "residual_screw_sac.zip",
+    "residual_v2": Path(__file__).with_name("weights") / "residual_wide_sac.zip",
     "residual_v1": Path(__file__).with_name("weights") / "residual_slack_sac.zip",
     "residual_v0": Path(__file__).with_name("weights") / "residual_insertion_sac.zip",
 }
 """Names of the models shipped with the package -> their files: ``residual``, SAC's actor
-cloned from ``policies.demonstrations``' slack rule for wide shunts (``slack_for_wide_shunts``,
-PSM1's path, a deadband of 0.1; README "Residual RL"); ``residual_v1``, the previous release's, cloned
-from the ungated rule (``slack_while_straightening``); ``residual_v0``, the first release's
-SAC residual on PSM2."""
+cloned from ``policies.demonstrations``' slack rule for a wide shunt's screw (``slack_for_wide_screw``,
+PSM1's path, the controller's plan observed; README "Residual RL"); ``residual_v2``, the previous
+release's, cloned from the rule for wide shunts without the plan (``slack_for_wide_shunts``, a
+deadband of 0.1); ``residual_v1``, cloned from the ungated rule (``slack_while_straightening``);
+``residual_v0``, the first release's SAC residual on PSM2."""
 DEMO_PREFIX = "demo:"
 """``demo:NAME`` is the hand-written residual NAME of ``policies.demonstrations`` (e.g.
 ``demo:slack_while_straightening``), run like a trained model."""
@@ -194,7 +198,9 @@ class ResidualModelPolicy:
         observe_forces = bool(residual.get("observe_forces", False))
         action_dims = residual.get("action_dims")
         accumulate = bool(residual.get("accumulate", False))
-        n_model = _check_spaces(model, n_env, self.source, observe_forces, action_dims, residual.get("task"), accumulate)
+        observe_plan = bool(residual.get("observe_plan", False))
+        n_model = _check_spaces(model, n_env, self.source, observe_forces, action_dims, residual.get("task"), accumulate,
+                                observe_plan)  # fmt: skip
         self.task = residual.get("task") or ("dilation" if n_model == ARM_ACTION_DIM else "insertion")
         if "alpha" not in residual:
             warnings.warn(f"{self.source}: no metadata beside it; assuming the default alpha and task {self.task!r}",
@@ -210,6 +216,8 @@ class ResidualModelPolicy:
         # The table's ablation (config) decides dilate/screw; the rest of the tuning is the training's.
         base_config = replace(ScriptedConfig(**trained), dilate=config.dilate, screw=config.screw) if config else ScriptedConfig(**trained)
         self.scripted = ScriptedPolicy.for_env(env, base_config)
+        # The plan a residual with observe_plan sees is the one this controller runs (the table's ablation).
+        self.plan = plan_features(base_config) if observe_plan else None
         self.path = PathOffsets.for_env(env, n_model // ARM_ACTION_DIM) if accumulate else None
         try:
             self.deadband = check_deadband(residual.get("deadband", 0.0))
@@ -231,7 +239,7 @@ class ResidualModelPolicy:
             if len(batch) != 1:
                 raise ValueError(f"{self.source}: a force-observing residual drives one env, got a batch of {len(batch)}")
             forces = np.array([self.read_forces()])
-        res_obs = residual_observation(batch, base[:, self.dims], forces, offsets)
+        res_obs = residual_observation(batch, base[:, self.dims], forces, offsets, self.plan)
         residual, _ = self.model.predict(res_obs, deterministic=deterministic)
         residual = apply_deadband(np.clip(residual, -1.0, 1.0), self.deadband)
         residual = expand_residual(residual, self.action_dims, self.alpha.size)
@@ -253,7 +261,7 @@ class ResidualModelPolicy:
 
 def _check_spaces(model, n_env: int, source: Path, observe_forces: bool = False,
                   action_dims: list[int] | None = None, task: str | None = None,
-                  accumulate: bool = False) -> int:  # fmt: skip
+                  accumulate: bool = False, observe_plan: bool = False) -> int:  # fmt: skip
     """The size of the base action the model corrects (7 per arm), after checking
     that it fits a residual on this env. ``action_dims``: a compact residual's
     dimensions (its metadata), None for a residual of whole arms."""
@@ -271,10 +279,12 @@ def _check_spaces(model, n_env: int, source: Path, observe_forces: bool = False,
     if n_model > n_env:
         raise PolicyLoadError(f"{source}: a residual for {n_model} action dimensions cannot drive this env's {n_env}")
     n_forces = N_FORCES if observe_forces else 0
+    n_plan = len(PLAN_FIELDS) if observe_plan else 0
     n_offsets = N_OFFSET_AXES * (n_model // ARM_ACTION_DIM) if accumulate else 0
-    expected = (OBS_DIM + n_model + n_forces + n_offsets,)
+    expected = (OBS_DIM + n_model + n_forces + n_plan + n_offsets,)
     if obs.shape != expected:
         forces = f" plus the {n_forces} grip forces" if n_forces else ""
+        forces += f" plus the {n_plan} plan flags" if n_plan else ""
         forces += f" plus the {n_offsets} path offsets" if n_offsets else ""
         raise PolicyLoadError(
             f"{source}: observation space shape {obs.shape} does not match the residual observation {expected} "

@@ -58,6 +58,9 @@ N_FORCES = 2
 """Forces a force-observing residual sees: PSM1's on the rim, PSM2's on the shunt."""
 FORCE_BOUND = 5.0
 """Upper bound of a scaled force in the observation space (50 N)."""
+PLAN_FIELDS = ("dilate", "screw")
+"""The scripted controller's plan a residual with ``observe_plan`` sees, 1 or 0 each:
+whether this episode dilates and whether it screws (Table I's ablations)."""
 
 RESIDUAL_BASES: dict[str, str] = {
     "AVSI/DilationResidual-v0": "AVSI/Dilation-v0",
@@ -106,13 +109,18 @@ def default_alpha(task: str) -> tuple[float, ...] | None:
 
 
 def residual_observation(
-    obs: np.ndarray, base_action: np.ndarray, forces: np.ndarray | None = None, offsets: np.ndarray | None = None
+    obs: np.ndarray,
+    base_action: np.ndarray,
+    forces: np.ndarray | None = None,
+    offsets: np.ndarray | None = None,
+    plan: np.ndarray | None = None,
 ) -> np.ndarray:
     """What the residual agent sees: the AVSI observation with its points taken
     relative to the fitted rim centre and its lengths in centimetres, followed by
     the scripted action, when given the grip forces (N, see
-    :meth:`avsi_gym.envs.base.AVSIEnv.grip_forces`) over :data:`FORCE_SCALE`, and when
-    given the path offsets (m, :class:`PathOffsets`) in centimetres. Works on one
+    :meth:`avsi_gym.envs.base.AVSIEnv.grip_forces`) over :data:`FORCE_SCALE`, when
+    given the controller's plan (:func:`plan_features`) as it is, and when given
+    the path offsets (m, :class:`PathOffsets`) in centimetres. Works on one
     observation or a batch (rows)."""
     o = np.array(obs, dtype=np.float64, ndmin=2)
     a0, a1 = OBS_LAYOUT["rim_centre"]
@@ -126,15 +134,30 @@ def residual_observation(
     parts = [o, np.array(base_action, dtype=np.float64, ndmin=2)]
     if forces is not None:
         parts.append(np.array(forces, dtype=np.float64, ndmin=2) / FORCE_SCALE)
+    if plan is not None:
+        parts.append(np.broadcast_to(np.array(plan, dtype=np.float64, ndmin=2), (len(o), len(PLAN_FIELDS))))
     if offsets is not None:
         parts.append(np.array(offsets, dtype=np.float64, ndmin=2) / FEATURE_SCALE)
     out = np.concatenate(parts, axis=1)
     return out[0] if np.ndim(obs) == 1 else out
 
 
-def residual_observation_space(n_action: int, observe_forces: bool = False, accumulate: bool = False) -> spaces.Box:
+def plan_features(config: ScriptedConfig) -> np.ndarray:
+    """The controller's plan as a residual with ``observe_plan`` sees it: one 0/1 per :data:`PLAN_FIELDS`."""
+    return np.array([float(getattr(config, name)) for name in PLAN_FIELDS])
+
+
+def plan_index(n_action: int, observe_forces: bool) -> int:
+    """Where the plan (:func:`plan_features`) starts in a residual observation with ``observe_plan``."""
+    return OBS_DIM + n_action + (N_FORCES if observe_forces else 0)
+
+
+def residual_observation_space(
+    n_action: int, observe_forces: bool = False, accumulate: bool = False, observe_plan: bool = False
+) -> spaces.Box:
     """Bounds of :func:`residual_observation` for an ``n_action``-wide base action,
-    with the grip forces or without, with the path offsets (``accumulate``) or without."""
+    with the grip forces or without, with the controller's plan or without, with the
+    path offsets (``accumulate``) or without."""
     low, high = observation_bounds()
     for name in RELATIVE_FIELDS:  # a difference of two bounded points
         b0, b1 = OBS_LAYOUT[name]
@@ -145,10 +168,12 @@ def residual_observation_space(n_action: int, observe_forces: bool = False, accu
         high[b0:b1] /= FEATURE_SCALE
     assert low.shape == (OBS_DIM,)
     n_forces = N_FORCES if observe_forces else 0
+    n_plan = len(PLAN_FIELDS) if observe_plan else 0
     n_offsets = N_OFFSET_AXES * (n_action // ARM_ACTION_DIM) if accumulate else 0
     offset_bound = PATH_OFFSET_LIMIT / FEATURE_SCALE
-    low = np.concatenate([low, -np.ones(n_action), np.zeros(n_forces), np.full(n_offsets, -offset_bound)])
-    high = np.concatenate([high, np.ones(n_action), np.full(n_forces, FORCE_BOUND), np.full(n_offsets, offset_bound)])
+    low = np.concatenate([low, -np.ones(n_action), np.zeros(n_forces + n_plan), np.full(n_offsets, -offset_bound)])
+    high = np.concatenate([high, np.ones(n_action), np.full(n_forces, FORCE_BOUND), np.ones(n_plan),
+                           np.full(n_offsets, offset_bound)])  # fmt: skip
     return spaces.Box(low, high, dtype=np.float64)
 
 
@@ -300,7 +325,8 @@ class ResidualWrapper(gym.Wrapper):
     `Box(low, high, (38 + n,), float64)`: the base env's observation, its points
     relative to the fitted rim centre and its lengths in centimetres
     (`residual_observation`), followed by the scripted action the residual will
-    be added to; with `observe_forces=True`, `(40 + n,)`: the two grip forces follow.
+    be added to; with `observe_forces=True`, `(40 + n,)`: the two grip forces follow;
+    with `observe_plan=True` two more entries, the controller's plan, follow them.
 
     | index     | observation                          | unit | source |
     |-----------|--------------------------------------|------|--------|
@@ -308,6 +334,7 @@ class ResidualWrapper(gym.Wrapper):
     | 38-(37+n) | scripted action `a_base` for this observation (all `n` dimensions) | [-1, 1] | `ScriptedPolicy.predict`, clipped to [-1, 1] |
     | 38+n      | `observe_forces` only: force on PSM1's grasp of the rim (0 when not holding; it slips above 7 N) | 10 N | `AVSIEnv.grip_forces` |
     | 39+n      | `observe_forces` only: force on PSM2's grip of the shunt (0 once released) | 10 N | as above |
+    | next 2    | `observe_plan` only: 1 if this episode's controller dilates, 1 if it screws (else 0; Table I's ablations) | - | `plan_features` |
     | last 3 per arm | `accumulate` only: each driven arm's path offset (world x, y, z) | cm | `PathOffsets` |
 
     The base observation (in metres there):
@@ -355,6 +382,7 @@ class ResidualWrapper(gym.Wrapper):
     | `reward`          | `"shaped"` | `"shaped"` or `"sparse"` |
     | `reward_weights`  | None     | `RewardWeights` (or a dict of its fields) for the shaped reward |
     | `observe_forces`  | False    | append the two grip forces to the observation |
+    | `observe_plan`    | False    | append the controller's plan (dilate, screw) to the observation |
     | `compact_action`  | False    | act only on the dimensions with `alpha > 0` |
     | `ablation_fraction` | 0.0    | share of episodes that are one of Table I's ablations (above) |
     | `accumulate`      | False    | translation residuals add up into a path offset (above) |
@@ -364,7 +392,7 @@ class ResidualWrapper(gym.Wrapper):
     * v0: initial release (relative, centimetre observation; slip penalty; PSM1 scripted in insertion).
       `observe_forces`, `compact_action`, `ablation_fraction` and `accumulate` added later, off
       by default (the default observation, action and episodes are unchanged). `deadband`
-      added later, 0 by default (no change).
+      added later, 0 by default (no change); then `observe_plan`, off by default.
     """
 
     def __init__(
@@ -379,6 +407,7 @@ class ResidualWrapper(gym.Wrapper):
         ablation_fraction: float = 0.0,
         accumulate: bool = False,
         deadband: float = 0.0,
+        observe_plan: bool = False,
     ) -> None:
         super().__init__(env)
         self.deadband = check_deadband(deadband)
@@ -403,7 +432,10 @@ class ResidualWrapper(gym.Wrapper):
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.action_dims.size,), dtype=np.float32)
         self.accumulate = bool(accumulate)
         self.path = PathOffsets.for_env(env) if self.accumulate else None
-        self.observation_space = residual_observation_space(self.n_action, self.observe_forces, self.accumulate)
+        self.observe_plan = bool(observe_plan)
+        self.observation_space = residual_observation_space(
+            self.n_action, self.observe_forces, self.accumulate, self.observe_plan
+        )
         self._base_action = np.zeros(self.n_action, dtype=np.float32)
 
     def _observe(self, obs: np.ndarray, starting: bool) -> np.ndarray:
@@ -416,7 +448,8 @@ class ResidualWrapper(gym.Wrapper):
         action, _ = self.scripted.predict(scripted_obs, episode_start=[starting], deterministic=True)
         self._base_action = np.clip(action, -1.0, 1.0).astype(np.float32)
         forces = np.array(self.env.unwrapped.grip_forces()) if self.observe_forces else None
-        return residual_observation(obs, self._base_action, forces, offsets)
+        plan = plan_features(self.scripted.config) if self.observe_plan else None
+        return residual_observation(obs, self._base_action, forces, offsets, plan)
 
     def _draw_experiment(self, seed: int | None) -> str | None:
         """This episode's ablation (one of :data:`ABLATIONS`), or None: the configured controller's episode."""
@@ -480,6 +513,7 @@ class ResidualWrapper(gym.Wrapper):
             "ablation_fraction": self.ablation_fraction,
             "accumulate": self.accumulate,
             "deadband": self.deadband,
+            "observe_plan": self.observe_plan,
         }
 
 
@@ -505,6 +539,7 @@ def make_residual_env(
     ablation_fraction: float = 0.0,
     accumulate: bool = False,
     deadband: float = 0.0,
+    observe_plan: bool = False,
     **env_kwargs: Any,
 ) -> ResidualWrapper:
     """Entry point of the registered residual ids: ``gym.make(base_id, **env_kwargs)`` wrapped.
@@ -518,7 +553,7 @@ def make_residual_env(
     env = gym.make(base_id, disable_env_checker=True, **env_kwargs)
     return ResidualWrapper(
         env, alpha, scripted_config, reward, reward_weights, observe_forces, compact_action, ablation_fraction, accumulate,
-        deadband,
+        deadband, observe_plan,
     )
 
 
@@ -558,6 +593,9 @@ __all__ = [
     "ARM_ALPHA",
     "INSERTION_ALPHA",
     "default_alpha",
+    "PLAN_FIELDS",
+    "plan_features",
+    "plan_index",
     "residual_observation",
     "residual_observation_space",
     "RESIDUAL_BASES",

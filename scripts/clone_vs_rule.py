@@ -1,19 +1,23 @@
 """How closely a cloned residual imitates its demonstration rule, step by step.
 
-    MUJOCO_GL=egl python scripts/clone_vs_rule.py policies/weights/residual_wide_sac.zip \\
-        --rule slack_for_wide_shunts --cell dilation_screw/0deg/14mm --trials 4
+    MUJOCO_GL=egl python scripts/clone_vs_rule.py residual \\
+        --rule slack_for_wide_screw --cell dilation_screw/0deg/14mm --trials 4
 
-Runs the rule through the model's residual env (its metadata: alpha, forces, path offsets) on
-the first ``--trials`` trial seeds of ``--seed`` (default 7, not Table I's) of one cell, with the
-U-Net perception, and asks the model for its action on each observation of the insertion stage
-(where a model trained on the insertion acts). Prints per trial the steps the rule pushed, the
-steps the model's output exceeds the deadband, and those where the two differ by more than 0.1,
-with the first few such steps (the scripted PSM1 x command, PSM1's grip load, rule, model).
+Runs the rule through the model's residual env (its metadata: alpha, forces, plan, path
+offsets) on the first ``--trials`` trial seeds of ``--seed`` (default 7, not Table I's) of one
+cell, with the cell's ablation and Table I's env (U-Net perception), and asks the model for its
+action on each observation of the insertion stage (where a model trained on the insertion acts).
+Prints per trial the steps the rule pushed, the steps the model's output exceeds its deadband,
+the largest model output where the rule is 0, and the steps where the two differ by more than
+0.1, with the first few such steps (the scripted PSM1 x command, PSM1's grip load, rule, model).
+Ends with a JSON line: per deadband of ``--deadbands``, the trials in which the model crosses it
+where the rule is 0, and the steps where the rule pushes and the model is over it.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
@@ -21,36 +25,43 @@ import numpy as np
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("model", type=Path)
+    parser.add_argument("model", help="a model .zip or a shipped model's name (residual, residual_v2, ...)")
     parser.add_argument("--rule", required=True, help="a policies.demonstrations rule, e.g. slack_for_wide_shunts")
     parser.add_argument("--cell", default="dilation_screw/0deg/14mm")
     parser.add_argument("--trials", type=int, default=4)
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--show", type=int, default=5, help="disagreeing steps printed per trial")
+    parser.add_argument("--deadbands", default="0.1,0.3,0.5", help="deadbands to count crossings for (comma-separated)")
     args = parser.parse_args()
-
-    import gymnasium as gym
+    deadbands = [float(d) for d in args.deadbands.split(",")]
 
     from avsi_gym.envs.observation import OBS_DIM
     from avsi_gym.motion import ARM_ACTION_DIM
-    from eval.trial import TABLE1_CELLS, trial_seed
+    from eval.trial import TABLE1_CELLS, make_env, trial_seed
     from policies.demonstrations import INSERTION_STAGE, make_demonstration
-    from policies.loading import load_policy, read_metadata
+    from policies.loading import SHIPPED_MODELS, load_policy, read_metadata
     from policies.residual import FORCE_SCALE, ResidualWrapper, apply_deadband
+    from policies.scripted import experiment_config
 
     cells = {c.key: c for c in TABLE1_CELLS}
     if args.cell not in cells:
         parser.error(f"--cell must be one of {', '.join(cells)}")
     cell = cells[args.cell]
-    meta = read_metadata(args.model)
+    model_path = SHIPPED_MODELS.get(args.model, Path(args.model))
+    meta = read_metadata(model_path)
     residual = meta.get("residual", meta)  # as policies.loading reads it
     load_index = OBS_DIM + 2 * ARM_ACTION_DIM
+    crossed = dict.fromkeys(deadbands, 0)  # trials in which the model crosses each deadband where the rule is 0
+    kept = dict.fromkeys(deadbands, 0)  # steps where the rule pushes and the model is over each deadband
+    pushed = 0
     for i in range(args.trials):
-        base = gym.make("AVSI/ShuntInsertion-v0", shunt_od_mm=cell.shunt_od_mm, vessel_angle_deg=cell.vessel_angle_deg)
-        policy = load_policy(args.model, base)  # checks the model against its metadata; cached per file
+        base = make_env(cell)
+        policy = load_policy(model_path, base)  # checks the model against its metadata; cached per file
         model, deadband = policy.model, policy.deadband
-        env = ResidualWrapper(base, alpha=residual["alpha"], compact_action=True, accumulate=residual["accumulate"],
-                              observe_forces=residual["observe_forces"])  # fmt: skip
+        env = ResidualWrapper(base, alpha=residual["alpha"], scripted_config=experiment_config(cell.experiment),
+                              compact_action=True, accumulate=residual["accumulate"],
+                              observe_forces=residual["observe_forces"],
+                              observe_plan=residual.get("observe_plan", False))  # fmt: skip
         rule = make_demonstration(args.rule, env.residual_config())
         obs, _ = env.reset(seed=trial_seed(args.seed, cell, i))
         rows = []
@@ -64,11 +75,22 @@ def main() -> None:
                 break
         env.close()
         rows = np.array(rows)
+        quiet = rows[:, 2] == 0  # steps where the rule adds nothing
+        stray = float(np.abs(rows[quiet, 3]).max()) if quiet.any() else 0.0
+        pushed += int((~quiet).sum())
+        for d in deadbands:
+            crossed[d] += int(stray >= d)
+            kept[d] += int((np.abs(rows[~quiet, 3]) >= d).sum())
         differ = np.flatnonzero(np.abs(rows[:, 2] - rows[:, 3]) > 0.1)
-        print(f"trial {i}: {len(rows)} insertion steps, rule pushed {int((rows[:, 2] != 0).sum())}, model over the "
-              f"deadband {int((apply_deadband(rows[:, 3], deadband) != 0).sum())}, differ by > 0.1: {len(differ)}")  # fmt: skip
+        print(f"trial {i}: {len(rows)} insertion steps, rule pushed {int((~quiet).sum())}, model over the "
+              f"deadband {int((apply_deadband(rows[:, 3], deadband) != 0).sum())}, largest where the rule is 0 "
+              f"{stray:.3f}, differ by > 0.1: {len(differ)}")  # fmt: skip
         for k in differ[: args.show]:
             print(f"    step {k}: scripted PSM1 x {rows[k, 0]:+.3f}, load {rows[k, 1]:.2f} N, rule {rows[k, 2]:+.2f}, model {rows[k, 3]:+.3f}")
+    summary = {"model": str(args.model), "rule": args.rule, "cell": args.cell, "seed": args.seed, "trials": args.trials,
+               "trials_crossing_deadband": {f"{d:g}": n for d, n in crossed.items()},
+               "rule_push_steps": pushed, "push_steps_over_deadband": {f"{d:g}": n for d, n in kept.items()}}  # fmt: skip
+    print(json.dumps(summary))
 
 
 if __name__ == "__main__":

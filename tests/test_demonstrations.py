@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 
 from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT
-from eval.trial import run_episode
+from eval.trial import make_policy, run_episode
 from policies.demonstrations import (
     INSERTION_STAGE,
     PSM2_TRANSLATION,
     SeatDeeperWhileScrewing,
+    SlackForWideScrew,
     SlackForWideShunts,
     SlackWhileStraightening,
     make_demonstration,
@@ -123,6 +124,38 @@ def test_wide_shunt_rule_leaves_an_8mm_trial_to_the_scripted_controller(shunt_od
         assert loaded == scripted
     else:
         assert loaded != scripted and policy.path.flat()[0, 0] < -0.5e-3  # eased by over 0.5 mm along world -x
+
+
+def test_wide_screw_rule_eases_only_when_the_observed_plan_has_the_screw():
+    rule = make_demonstration("slack_for_wide_screw", SlackForWideScrew.MEASURED_ON)
+    wide_rule = make_demonstration("slack_for_wide_shunts", SlackForWideShunts.MEASURED_ON)
+    rng = np.random.default_rng(2)
+    obs = observations(2000)
+    forces, plan = rng.uniform(0.0, 0.8, size=(2000, 2)), rng.integers(2, size=(2000, 2)).astype(float)
+    obs[:, OBS_LAYOUT["shunt_od"][0]] = rng.choice([0.8, 1.4], size=2000)
+    with_plan = np.concatenate([obs[:, : OBS_DIM + 14], forces, plan, obs[:, OBS_DIM + 14 :]], axis=1)
+    assert with_plan.shape[1:] == rule.observation_space.shape
+    without_plan = np.delete(with_plan, [OBS_DIM + 16, OBS_DIM + 17], axis=1)
+    expected = np.where(plan[:, 1:] == 1.0, wide_rule.predict(without_plan)[0], 0.0)
+    np.testing.assert_array_equal(rule.predict(with_plan)[0], expected)
+    assert (expected != 0).any() and ((plan[:, 1] == 0) & (wide_rule.predict(without_plan)[0][:, 0] != 0)).any()
+    with pytest.raises(ValueError, match="observe_plan=True"):
+        make_demonstration("slack_for_wide_screw", SlackForWideShunts.MEASURED_ON)
+
+
+@pytest.mark.parametrize("experiment", ["dilation_only", "dilation_screw"])
+def test_wide_screw_rule_in_eval_leaves_dilation_only_to_the_scripted_controller(experiment):
+    """Through avsi-eval's loader, which builds the plan from the table's ablation: a 14 mm
+    trial without the screw is the scripted one bit for bit; with it, the rim is eased."""
+    env = gym.make("AVSI/ShuntInsertion-v0", shunt_od_mm=14, perception="oracle")
+    scripted = run_episode(env, make_policy("scripted", env, experiment), seed=5)
+    policy = make_policy("demo:slack_for_wide_screw", env, experiment)
+    loaded = run_episode(env, policy, seed=5)
+    env.close()
+    if experiment == "dilation_only":
+        assert loaded == scripted
+    else:
+        assert loaded != scripted and policy.path.flat()[0, 0] < -0.5e-3
 
 
 def screwing_observations(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -26,8 +26,10 @@ from policies.residual import (
     ARM_ALPHA,
     INSERTION_ALPHA,
     PATH_OFFSET_LIMIT,
+    PLAN_FIELDS,
     PathOffsets,
     compose,
+    plan_index,
     residual_alpha,
     residual_observation,
 )
@@ -235,6 +237,37 @@ def test_ablation_draws_follow_the_seed_and_the_fraction():
     with pytest.raises(ValueError, match="dilation stage has no ablation"):
         gym.make("AVSI/DilationResidual-v0", ablation_fraction=0.5, **ORACLE)
     env.close()
+
+
+def test_observed_plan_is_the_episodes_ablation_and_a_mismatched_model_is_refused(tmp_path):
+    """With observe_plan the residual sees (dilate, screw) of the experiment the controller
+    runs this episode, ablations included; the loader builds the same entries, and refuses
+    a model whose metadata disagrees about them."""
+    env = gym.make("AVSI/InsertionResidual-v0", observe_plan=True, ablation_fraction=1.0, **ORACLE)
+    start = plan_index(14, observe_forces=False)
+    assert env.observation_space.shape == (OBS_DIM + 14 + len(PLAN_FIELDS),)
+    seen = {}
+    for seed in range(12):
+        obs, info = env.reset(seed=seed)
+        assert env.observation_space.contains(obs)
+        seen[info["experiment"]] = obs[start : start + 2].tolist()
+    assert seen == {"no_dilation": [0.0, 1.0], "dilation_only": [1.0, 0.0]}
+    assert env.get_wrapper_attr("residual_config")()["observe_plan"] is True
+    hp = train_residual.load_hyperparams("sac", "AVSI/InsertionResidual-v0")
+    hp.algo_kwargs.update(buffer_size=100, policy_kwargs="dict(net_arch=[16])")
+    path = tmp_path / "plan.zip"
+    train_residual.create_model("sac", env, hp, seed=0).save(path)
+    meta = {"algo": "sac", "residual": env.get_wrapper_attr("residual_config")()}
+    plain = gym.make("AVSI/ShuntInsertion-v0", **ORACLE)
+    path.with_suffix(".json").write_text(json.dumps(meta))
+    for experiment, plan in (("dilation_only", [1.0, 0.0]), ("dilation_screw", [1.0, 1.0])):
+        policy = make_policy(str(path), plain, experiment)
+        assert policy.plan.tolist() == plan
+    path.with_suffix(".json").write_text(json.dumps({**meta, "residual": {**meta["residual"], "observe_plan": False}}))
+    with pytest.raises(PolicyLoadError, match=r"plan\.zip.*observation space"):
+        load_policy(path, plain)
+    env.close()
+    plain.close()
 
 
 def _tip_after_a_push(accumulate: bool, push: float, steps: int = 30) -> np.ndarray:
@@ -651,10 +684,11 @@ def test_the_shipped_residuals_load_with_their_training_metadata(name):
     env = gym.make("AVSI/ShuntInsertion-v0", **ORACLE)
     policy = load_policy(name, env)
     assert SHIPPED_MODELS[name].is_file() and policy.task == "insertion"
-    if name in ("residual", "residual_v1"):  # PSM1's pull axis, on its path, seeing the grip forces
+    if name in ("residual", "residual_v2", "residual_v1"):  # PSM1's pull axis, on its path, seeing the grip forces
         np.testing.assert_array_equal(policy.alpha, np.float32([0.15] + [0.0] * 13))
         assert policy.path is not None and policy.read_forces is not None
-        assert policy.deadband == (0.1 if name == "residual" else 0.0)
+        assert policy.deadband == {"residual": 0.5, "residual_v2": 0.1, "residual_v1": 0.0}[name]
+        assert (policy.plan is not None) == (name == "residual")  # it sees whether the screw will come
     else:
         np.testing.assert_array_equal(policy.alpha, np.float32(INSERTION_ALPHA))
     obs, _ = env.reset(seed=SEED)
