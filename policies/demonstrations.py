@@ -171,9 +171,9 @@ class SlackForWideScrew(SlackForWideShunts):
 
     Why: the slack is there for the screw. The rim slips when PSM2 turns a jammed wide shunt
     and drags it, and the eased rim lets the screw seat it. Without a screw (Table I's
-    "Dilation only") the slack changed which 14 mm trials failed, not how many: with the
-    shipped ``slack_for_wide_shunts`` clone, 6 trials gained and 9 lost of 200 (README,
-    "Residual RL"), D down from 11 to 6, S up from 172 to 180. A residual cannot tell the
+    "Dilation only") the slack changed which 14 mm trials failed, not how many: with
+    ``residual_v2``, the clone of ``slack_for_wide_shunts``, 6 trials gained and 9 lost of 200
+    (README, "Residual RL"), D down from 11 to 6, S up from 172 to 180. A residual cannot tell the
     two experiments apart from the scene (the straighten is the same), so this rule needs
     the controller's plan in its observation (``observe_plan``) and pushes only when the
     plan has the screw.
