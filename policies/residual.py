@@ -437,6 +437,7 @@ class ResidualWrapper(gym.Wrapper):
             self.n_action, self.observe_forces, self.accumulate, self.observe_plan
         )
         self._base_action = np.zeros(self.n_action, dtype=np.float32)
+        self._plan = plan_features(self.scripted_config) if self.observe_plan else None  # reset() sets each episode's
 
     def _observe(self, obs: np.ndarray, starting: bool) -> np.ndarray:
         """Ask the controller for this observation's action (once: it is stateful)."""
@@ -448,8 +449,7 @@ class ResidualWrapper(gym.Wrapper):
         action, _ = self.scripted.predict(scripted_obs, episode_start=[starting], deterministic=True)
         self._base_action = np.clip(action, -1.0, 1.0).astype(np.float32)
         forces = np.array(self.env.unwrapped.grip_forces()) if self.observe_forces else None
-        plan = plan_features(self.scripted.config) if self.observe_plan else None
-        return residual_observation(obs, self._base_action, forces, offsets, plan)
+        return residual_observation(obs, self._base_action, forces, offsets, self._plan)
 
     def _draw_experiment(self, seed: int | None) -> str | None:
         """This episode's ablation (one of :data:`ABLATIONS`), or None: the configured controller's episode."""
@@ -472,6 +472,8 @@ class ResidualWrapper(gym.Wrapper):
             self._set_ablation(self._draw_experiment(seed))
         obs, info = self.env.reset(seed=seed, options=options)
         self.scripted.reset()
+        if self.observe_plan:  # the plan is the episode's: it changes only with an ablation draw
+            self._plan = plan_features(self.scripted.config)
         res_obs = self._observe(obs, starting=True)
         self.shaped.reset(self.env.unwrapped)
         experiment = experiment_of(self.scripted.config)

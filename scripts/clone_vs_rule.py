@@ -33,7 +33,12 @@ def main() -> None:
     parser.add_argument("--show", type=int, default=5, help="disagreeing steps printed per trial")
     parser.add_argument("--deadbands", default="0.1,0.3,0.5", help="deadbands to count crossings for (comma-separated)")
     args = parser.parse_args()
-    deadbands = [float(d) for d in args.deadbands.split(",")]
+    try:
+        deadbands = [float(d) for d in args.deadbands.split(",")]
+    except ValueError:
+        parser.error(f"--deadbands must be comma-separated numbers, got {args.deadbands!r}")
+    if not all(0.0 <= d < 1.0 for d in deadbands):
+        parser.error(f"--deadbands must lie in [0, 1), got {args.deadbands!r}")
 
     from avsi_gym.envs.observation import OBS_DIM
     from avsi_gym.motion import ARM_ACTION_DIM

@@ -29,7 +29,7 @@ AVSI/InsertionResidual-v0:
   learning_rate: !!float 3e-4
   buffer_size: 200000
   batch_size: 256
-  learning_starts: 12000  # ~54 episodes, half of them the demonstration's
+  learning_starts: 12000  # 64 episodes in the shipped run, about half of them the demonstration's
   gamma: 0.995
   tau: 0.005
   train_freq: 64
