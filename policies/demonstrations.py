@@ -18,6 +18,7 @@ The rules (:data:`DEMONSTRATIONS`):
 | ``slack_while_straightening`` | PSM1 world x, -1 | PSM2 straightens the shunt | 14 mm rims slip out of PSM1's jaw then |
 | ``slack_for_wide_shunts`` | PSM1 world x, -1 | as above, with shunts over 11 mm only | the same slips, without touching 8 mm rims, which are not at risk |
 | ``slack_for_wide_screw`` | PSM1 world x, -1 | as above, when the controller's plan (observed) has the screw | the slips come with the screw; without one the slack only moves failures |
+| ``slack_back_off_and_seat`` | as above; and PSM2 world x, -1, up to 3 mm; PSM2 world z, -1, up to 2 mm | as above; x while PSM1's load is over 4.5 N, z while PSM2 screws | PSM2's unseen calibration error: a shunt in too far toward PSM1 drags the rim (the load shows it), one too high is caught at the rim |
 | ``seat_deeper_while_screwing`` | PSM2 translation, along the rim's inward normal, up to 4 mm | PSM2 screws a shunt under 11 mm | the released 8 mm shunt tumbled in a 30 deg lumen (a simulator fault, since fixed) |
 
 Each rule also names the residual it was measured on (its ``MEASURED_ON``), so
@@ -35,7 +36,16 @@ from gymnasium import spaces
 
 from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT, STAGES
 from avsi_gym.motion import ARM_ACTION_DIM
-from policies.residual import FEATURE_SCALE, PATH_OFFSET_LIMIT, PLAN_FIELDS, plan_index, residual_observation_space
+from avsi_gym.scene.spec import DEG
+from policies.residual import (
+    FEATURE_SCALE,
+    FORCE_SCALE,
+    N_OFFSET_AXES,
+    PATH_OFFSET_LIMIT,
+    PLAN_FIELDS,
+    plan_index,
+    residual_observation_space,
+)
 
 PSM1_X = 0
 """Action index of PSM1's world-x translation (the rim arm's pull axis)."""
@@ -199,6 +209,104 @@ class SlackForWideScrew(SlackForWideShunts):
 
 PSM2_TRANSLATION = (ARM_ACTION_DIM, ARM_ACTION_DIM + 1, ARM_ACTION_DIM + 2)
 """Action indices of PSM2's world-frame translation (the shunt arm)."""
+PSM2_X, PSM2_Z = ARM_ACTION_DIM, ARM_ACTION_DIM + 2
+"""Action indices of PSM2's world x and z translation."""
+PSM1_LOAD = OBS_DIM + 2 * ARM_ACTION_DIM
+"""Residual observation index of PSM1's grip load (with ``observe_forces``: after the 14-wide scripted action)."""
+PSM2_ROTATION = slice(OBS_DIM + ARM_ACTION_DIM + 3, OBS_DIM + ARM_ACTION_DIM + 6)
+"""Residual observation entries of the scripted PSM2 rotation command (world frame)."""
+SCREW_RATE = 0.05
+"""A scripted PSM2 rotation command about the fitted rim normal over this is the screw."""
+UPRIGHT_TILT = 7.5 * DEG
+""":class:`SlackBackOffAndSeat` moves PSM2 only where the fitted rim normal is this close to world
++z (Table I's 0 deg vessels, not its 15 and 30 deg ones)."""
+
+
+class SlackBackOffAndSeat(SlackForWideScrew):
+    """:class:`SlackForWideScrew`; and at upright vessels PSM2 backs a dragging shunt off and seats it deeper.
+
+    Why: with the slack alone, about one 14 mm dilation + screw trial in eight still fails at
+    0 deg, half D and half S. On dev seeds (base seed 7, 0 deg / 14 mm, 100 trials) both
+    follow PSM2's calibration error, which neither the controller nor a residual sees:
+
+    - **D:** the trials whose rim slipped had PSM2's error toward world +x (mean +0.76 mm
+      against +0.05 mm in those that succeeded): the shunt's leading end went in deeper on
+      PSM1's stretched side than planned, and dragged the rim. PSM1's load shows it, climbing
+      from about 4.5 N to the jaw's 7 N as PSM2 straightens. So while PSM1's load is over
+      ``min_load`` newtons, PSM2 moves along world -x (a full push on its accumulated path)
+      until its path offset is ``max_back_off`` metres that way. The offset then stays: it
+      corrects the error the load revealed.
+    - **S:** the shunts that ended outside the lumen had PSM2's error upward (mean +0.5 mm
+      against -0.1 mm): the screw ended with the leading end caught at the rim, and it came
+      out when the jaws opened. So while PSM2 screws (its scripted rotation about the fitted
+      rim normal over :data:`SCREW_RATE`), it moves along world -z until its path offset is
+      ``extra_depth`` metres down.
+
+    On those 100 trials: 91 successes (D 3, S 6) against the slack's 87 (6, 7) and the
+    scripted controller's 86 (8, 6). Each alone did worse: the back-off 88 (3, 9), the seat 86
+    (12, 2): a deeper shunt drags more rims, and the back-off relieves them. Both act only
+    where the slack does (shunts wider than ``min_shunt_od``, a plan with the screw, the
+    insertion stage), and only where the fitted rim normal is within ``max_tilt`` of world +z:
+    at 30 deg (50 dev trials) the seat made rims slip (38 against the slack's 46) and the
+    back-off alone did not help (45). There the rule is ``slack_for_wide_screw``. The variants
+    are ``scripts/psm2_rule_variants.py``'s (README, "Residual RL").
+
+    The timing matters: the same 2 mm taken at the insertion's start made 18 rims slip (79 of
+    100). The screw test also passes briefly in some trials before the screw (PSM2 turning
+    into the rim frame), so up to about 0.6 mm of the seat can come early. SAC's actor cloned
+    from this rule (``sac_psm2_demo``) pushed PSM2 down at the insertion's start and with some
+    8 mm shunts, and was not shipped.
+    """
+
+    NAME = "slack_back_off_and_seat"
+    MEASURED_ON: dict[str, Any] = {
+        **SlackForWideScrew.MEASURED_ON,
+        # PSM1 x as the slack rules (3.75 mm/s); PSM2 x and z up to 7.5 mm/s, fast enough to act
+        # within the 0.2-0.4 s in which a dragged rim's load climbs to the jaw's hold.
+        "alpha": [0.15] + [0.0] * (ARM_ACTION_DIM - 1) + [0.3, 0.0, 0.3] + [0.0] * (ARM_ACTION_DIM - 3),
+        "action_dims": [PSM1_X, PSM2_X, PSM2_Z],
+    }
+    """As ``slack_for_wide_screw``'s, with PSM2's world x and z driven too."""
+
+    def __init__(self, action_dims: Sequence[int], push: float = -1.0, threshold: float = -0.05,
+                 min_shunt_od: float = 11.0e-3, min_load: float = 4.5, max_back_off: float = 3.0e-3,
+                 extra_depth: float = 2.0e-3, max_tilt: float = UPRIGHT_TILT) -> None:  # fmt: skip
+        super().__init__(action_dims, push, threshold, min_shunt_od)
+        dims = [int(d) for d in action_dims]
+        if not {PSM2_X, PSM2_Z} <= set(dims):
+            raise ValueError(f"{self.NAME} drives PSM2's x and z (actions {PSM2_X}, {PSM2_Z}) too; the residual acts on {dims}")
+        for name, value in (("max_back_off", max_back_off), ("extra_depth", extra_depth)):
+            if not 0.0 <= value <= PATH_OFFSET_LIMIT:
+                raise ValueError(f"{name} must lie in [0, {PATH_OFFSET_LIMIT}] m (the path offset limit), got {value}")
+        if not min_load > 0.0:
+            raise ValueError(f"min_load must be positive (N), got {min_load}")
+        if not 0.0 <= max_tilt <= np.pi / 2:
+            raise ValueError(f"max_tilt must lie in [0, pi/2] rad, got {max_tilt}")
+        self.x_index, self.z_index = dims.index(PSM2_X), dims.index(PSM2_Z)
+        self.min_load, self.max_back_off, self.extra_depth = float(min_load), float(max_back_off), float(extra_depth)
+        self.min_normal_z = float(np.cos(max_tilt))
+
+    @classmethod
+    def from_residual_config(cls, config: dict[str, Any], **kwargs: Any):
+        rule = super().from_residual_config(config, **kwargs)
+        if not rule.observe_forces:
+            raise ValueError(f"{cls.NAME} needs a residual that observes the grip forces (observe_forces=True)")
+        return rule
+
+    def actions(self, obs: np.ndarray) -> np.ndarray:
+        action = super().actions(obs)
+        wide = obs[:, OBS_LAYOUT["shunt_od"][0]] * FEATURE_SCALE > self.min_shunt_od
+        normal = obs[:, slice(*OBS_LAYOUT["rim_normal"])]
+        upright = normal[:, 2] >= self.min_normal_z
+        acting = (obs[:, INSERTION_STAGE] > 0.5) & wide & (obs[:, self.screw_index] > 0.5) & upright
+        psm2_offset = obs[:, -N_OFFSET_AXES:] * FEATURE_SCALE  # the last arm's path offset, cm -> m
+        dragged = obs[:, PSM1_LOAD] * FORCE_SCALE > self.min_load
+        back_off = acting & dragged & (-psm2_offset[:, 0] < self.max_back_off)
+        screwing = np.sum(obs[:, PSM2_ROTATION] * normal, axis=1) > SCREW_RATE
+        seat = acting & screwing & (-psm2_offset[:, 2] < self.extra_depth)
+        action[:, self.x_index] = np.where(back_off, -1.0, 0.0)
+        action[:, self.z_index] = np.where(seat, -1.0, 0.0)
+        return action
 
 
 class SeatDeeperWhileScrewing(PathRule):
@@ -232,7 +340,7 @@ class SeatDeeperWhileScrewing(PathRule):
     """The residual settings the rule runs on in ``avsi-eval`` (``demo:seat_deeper_while_screwing``)."""
 
     def __init__(self, action_dims: Sequence[int], extra_depth: float = 4.0e-3, max_shunt_od: float = 11.0e-3,
-                 screw_rate: float = 0.05) -> None:  # fmt: skip
+                 screw_rate: float = SCREW_RATE) -> None:  # fmt: skip
         dims = [int(d) for d in action_dims]
         if not set(PSM2_TRANSLATION) <= set(dims):
             raise ValueError(f"seat_deeper_while_screwing drives PSM2's translation (actions {list(PSM2_TRANSLATION)}); "
@@ -245,7 +353,7 @@ class SeatDeeperWhileScrewing(PathRule):
 
     def actions(self, obs: np.ndarray) -> np.ndarray:
         normal = obs[:, slice(*OBS_LAYOUT["rim_normal"])]
-        psm2_rotation = obs[:, OBS_DIM + ARM_ACTION_DIM + 3 : OBS_DIM + ARM_ACTION_DIM + 6]
+        psm2_rotation = obs[:, PSM2_ROTATION]
         psm2_offset = obs[:, -3:] * FEATURE_SCALE  # the last path offset is PSM2's (cm -> m)
         shunt_od = obs[:, OBS_LAYOUT["shunt_od"][0]] * FEATURE_SCALE
         depth_gone = -np.sum(psm2_offset * normal, axis=1)
@@ -257,7 +365,8 @@ class SeatDeeperWhileScrewing(PathRule):
 
 
 DEMONSTRATIONS: dict[str, type[PathRule]] = {
-    rule.NAME: rule for rule in (SlackWhileStraightening, SlackForWideShunts, SlackForWideScrew, SeatDeeperWhileScrewing)
+    rule.NAME: rule
+    for rule in (SlackWhileStraightening, SlackForWideShunts, SlackForWideScrew, SlackBackOffAndSeat, SeatDeeperWhileScrewing)
 }
 """Demonstration rules by the name ``avsi-train``'s ``demo_policy`` gives."""
 
@@ -280,6 +389,7 @@ def demonstration_policy(name: str) -> tuple[PathRule, dict[str, Any]]:
 __all__ = [
     "DEMONSTRATIONS",
     "PathRule",
+    "SlackBackOffAndSeat",
     "SeatDeeperWhileScrewing",
     "SlackForWideScrew",
     "SlackForWideShunts",

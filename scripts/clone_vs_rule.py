@@ -7,11 +7,12 @@ Runs the rule through the model's residual env (its metadata: alpha, forces, pla
 offsets) on the first ``--trials`` trial seeds of ``--seed`` (default 7, not Table I's) of one
 cell, with the cell's ablation and Table I's env (U-Net perception), and asks the model for its
 action on each observation of the insertion stage (where a model trained on the insertion acts).
-Prints per trial the steps the rule pushed, the steps the model's output exceeds its deadband,
-the largest model output where the rule is 0, and the steps where the two differ by more than
-0.1, with the first few such steps (the scripted PSM1 x command, PSM1's grip load, rule, model).
-Ends with a JSON line: per deadband of ``--deadbands``, the trials in which the model crosses it
-where the rule is 0, and the steps where the rule pushes and the model is over it.
+Counts action entries (a step's value on one residual dimension). Prints per trial the entries
+the rule pushed, the entries where the model's output exceeds its deadband, the largest model
+output where the rule is 0, and the steps where the two differ by more than 0.1 on some
+dimension, with the first few such steps (the scripted PSM1 x command, PSM1's grip load, rule,
+model). Ends with a JSON line: per deadband of ``--deadbands``, the trials in which the model
+crosses it where the rule is 0, and the entries where the rule pushes and the model is over it.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ def main() -> None:
     residual = meta.get("residual", meta)  # as policies.loading reads it
     load_index = OBS_DIM + 2 * ARM_ACTION_DIM
     crossed = dict.fromkeys(deadbands, 0)  # trials in which the model crosses each deadband where the rule is 0
-    kept = dict.fromkeys(deadbands, 0)  # steps where the rule pushes and the model is over each deadband
+    kept = dict.fromkeys(deadbands, 0)  # entries where the rule pushes and the model is over each deadband
     pushed = 0
     for i in range(args.trials):
         base = make_env(cell)
@@ -69,32 +70,35 @@ def main() -> None:
                               observe_plan=residual.get("observe_plan", False))  # fmt: skip
         rule = make_demonstration(args.rule, env.residual_config())
         obs, _ = env.reset(seed=trial_seed(args.seed, cell, i))
-        rows = []
+        context, demos, clones = [], [], []
         while True:
             demo, _ = rule.predict(obs)
             clone, _ = model.predict(obs, deterministic=True)
             if obs[INSERTION_STAGE] > 0.5:
-                rows.append((obs[OBS_DIM], obs[load_index] * FORCE_SCALE, demo[0], clone[0]))
+                context.append((obs[OBS_DIM], obs[load_index] * FORCE_SCALE))
+                demos.append(demo)
+                clones.append(clone)
             obs, _, terminated, truncated, _ = env.step(demo)
             if terminated or truncated:
                 break
         env.close()
-        rows = np.array(rows)
-        quiet = rows[:, 2] == 0  # steps where the rule adds nothing
-        stray = float(np.abs(rows[quiet, 3]).max()) if quiet.any() else 0.0
+        context, demos, clones = np.array(context), np.array(demos), np.array(clones)
+        quiet = demos == 0  # entries (step, action dimension) where the rule adds nothing
+        stray = float(np.abs(clones[quiet]).max()) if quiet.any() else 0.0
         pushed += int((~quiet).sum())
         for d in deadbands:
             crossed[d] += int(stray >= d)
-            kept[d] += int((np.abs(rows[~quiet, 3]) >= d).sum())
-        differ = np.flatnonzero(np.abs(rows[:, 2] - rows[:, 3]) > 0.1)
-        print(f"trial {i}: {len(rows)} insertion steps, rule pushed {int((~quiet).sum())}, model over the "
-              f"deadband {int((apply_deadband(rows[:, 3], deadband) != 0).sum())}, largest where the rule is 0 "
-              f"{stray:.3f}, differ by > 0.1: {len(differ)}")  # fmt: skip
+            kept[d] += int((np.abs(clones[~quiet]) >= d).sum())
+        differ = np.flatnonzero(np.abs(demos - clones).max(axis=1) > 0.1)
+        print(f"trial {i}: {len(demos)} insertion steps, rule pushed {int((~quiet).sum())} entries, model over the "
+              f"deadband {int((apply_deadband(clones, deadband) != 0).sum())}, largest where the rule is 0 "
+              f"{stray:.3f}, steps that differ by > 0.1: {len(differ)}")  # fmt: skip
         for k in differ[: args.show]:
-            print(f"    step {k}: scripted PSM1 x {rows[k, 0]:+.3f}, load {rows[k, 1]:.2f} N, rule {rows[k, 2]:+.2f}, model {rows[k, 3]:+.3f}")
+            print(f"    step {k}: scripted PSM1 x {context[k, 0]:+.3f}, PSM1 load {context[k, 1]:.2f} N, "
+                  f"rule {np.round(demos[k], 2).tolist()}, model {np.round(clones[k], 3).tolist()}")  # fmt: skip
     summary = {"model": str(args.model), "rule": args.rule, "cell": args.cell, "seed": args.seed, "trials": args.trials,
                "trials_crossing_deadband": {f"{d:g}": n for d, n in crossed.items()},
-               "rule_push_steps": pushed, "push_steps_over_deadband": {f"{d:g}": n for d, n in kept.items()}}  # fmt: skip
+               "rule_push_entries": pushed, "push_entries_over_deadband": {f"{d:g}": n for d, n in kept.items()}}  # fmt: skip
     print(json.dumps(summary))
 
 

@@ -19,6 +19,7 @@ from policies.demonstrations import (
     INSERTION_STAGE,
     PSM2_TRANSLATION,
     SeatDeeperWhileScrewing,
+    SlackBackOffAndSeat,
     SlackForWideScrew,
     SlackForWideShunts,
     SlackWhileStraightening,
@@ -171,6 +172,59 @@ def screwing_observations(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray
     obs[:, OBS_DIM + 10 : OBS_DIM + 13] = rotation * normal
     obs[:, -3:] = -normal * rng.uniform(0.0, 0.6, size=(n, 1))  # PSM2's offset inward, 0-6 mm, in cm
     return obs, normal
+
+
+def test_psm2_rule_backs_off_while_psm1_is_loaded_and_seats_deeper_while_screwing_at_upright_vessels():
+    rule = make_demonstration("slack_back_off_and_seat", SlackBackOffAndSeat.MEASURED_ON)
+    screw_rule = make_demonstration("slack_for_wide_screw", SlackForWideScrew.MEASURED_ON)
+    n, rng = 4000, np.random.default_rng(3)
+    obs, _ = screwing_observations(n, seed=3)
+    tilt, azimuth = rng.uniform(0.0, 20.0 * np.pi / 180, size=n), rng.uniform(0.0, 2 * np.pi, size=n)  # Table I's 0-30 deg
+    normal = np.stack([np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)], axis=1)
+    obs[:, slice(*OBS_LAYOUT["rim_normal"])] = normal
+    obs[:, OBS_DIM + 10 : OBS_DIM + 13] = rng.uniform(-0.2, 0.2, size=(n, 1)) * normal  # PSM2's rotation command
+    forces, plan = rng.uniform(0.0, 0.8, size=(n, 2)), rng.integers(2, size=(n, 2)).astype(float)
+    obs[:, -3] = rng.uniform(-0.5, 0.1, size=n)  # PSM2's world-x offset, cm: 1 mm forward to 5 mm back
+    obs[:, -1] = rng.uniform(-0.4, 0.1, size=n)  # and its z offset: 1 mm up to 4 mm down
+    with_plan = np.concatenate([obs[:, : OBS_DIM + 14], forces, plan, obs[:, OBS_DIM + 14 :]], axis=1)
+    assert with_plan.shape[1:] == rule.observation_space.shape
+    action, _ = rule.predict(with_plan)
+    assert action.shape == (n, 3)
+    np.testing.assert_array_equal(action[:, :1], screw_rule.predict(with_plan)[0])  # PSM1: the slack as before
+    upright = tilt <= 7.5 * np.pi / 180  # Table I's 0 deg vessels
+    acting = (obs[:, INSERTION_STAGE] == 1.0) & (obs[:, OBS_LAYOUT["shunt_od"][0]] > 1.1) & (plan[:, 1] == 1.0) & upright
+    back_off = acting & (forces[:, 0] > 0.45) & (obs[:, -3] > -0.3)  # over 4.5 N; backed off less than 3 mm
+    screwing = np.sum(obs[:, OBS_DIM + 10 : OBS_DIM + 13] * normal, axis=1) > 0.05
+    seat = acting & screwing & (obs[:, -1] > -0.2)  # down less than 2 mm
+    np.testing.assert_array_equal(action[:, 1], np.where(back_off, -1.0, 0.0))
+    np.testing.assert_array_equal(action[:, 2], np.where(seat, -1.0, 0.0))
+    tilted = (obs[:, INSERTION_STAGE] == 1.0) & (forces[:, 0] > 0.45) & (plan[:, 1] == 1.0) & ~upright
+    assert back_off.any() and seat.any() and tilted.any() and (acting & (obs[:, -3] <= -0.3)).any()
+    with pytest.raises(ValueError, match="observe_forces=True"):
+        make_demonstration("slack_back_off_and_seat", {**SlackBackOffAndSeat.MEASURED_ON, "observe_forces": False})
+    with pytest.raises(ValueError, match="drives PSM2's x and z"):
+        SlackBackOffAndSeat([0, 7])
+    with pytest.raises(ValueError, match="max_back_off"):
+        SlackBackOffAndSeat([0, 7, 9], max_back_off=6e-3)
+    with pytest.raises(ValueError, match="max_tilt"):
+        SlackBackOffAndSeat([0, 7, 9], max_tilt=-0.1)
+
+
+def test_psm2_rule_moves_psm2_in_a_real_14mm_trial_and_leaves_8mm_ones_alone():
+    """Through avsi-eval's loader: with an 8 mm shunt the trial is the scripted one bit for
+    bit; at 14 mm PSM2's path ends 2 mm lower (the seat) and at most 3 mm toward world -x."""
+    for shunt_od_mm in (8, 14):
+        env = gym.make("AVSI/ShuntInsertion-v0", shunt_od_mm=shunt_od_mm, perception="oracle")
+        scripted = run_episode(env, make_policy("scripted", env, "dilation_screw"), seed=5)
+        policy = make_policy("demo:slack_back_off_and_seat", env, "dilation_screw")
+        loaded = run_episode(env, policy, seed=5)
+        env.close()
+        if shunt_od_mm == 8:
+            assert loaded == scripted
+        else:
+            psm2_offset = policy.path.flat()[0, 3:]
+            assert loaded != scripted and -3.0e-3 - 1e-9 <= psm2_offset[0] <= 0.0
+            assert psm2_offset[2] == pytest.approx(-2.0e-3, abs=0.31e-3)  # within one step (7.5 mm/s * 0.04 s)
 
 
 def test_seating_rule_moves_psm2_inward_only_while_it_screws_a_small_shunt():
