@@ -26,16 +26,12 @@ keeps the slack on PSM1 of ``slack_for_wide_screw``:
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
-import time
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 
 import numpy as np
-from tqdm import tqdm
+from dev_trials import parse_variant_args, run_variant_trials
 
 ANY_TILT = math.pi / 2
 VARIANTS: dict[str, dict[str, float]] = {
@@ -78,25 +74,8 @@ def run_one(variant: str, cell_key: str, seed: int) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--variant", required=True, choices=["scripted", *VARIANTS])
-    parser.add_argument("--cell", required=True, help="a Table I cell key, e.g. dilation_screw/0deg/14mm")
-    parser.add_argument("--trials", type=int, default=100)
-    parser.add_argument("--seed", type=int, default=7, help="base seed of the trial seeds (default 7: not Table I's)")
-    parser.add_argument("--workers", type=int, default=2)
-    args = parser.parse_args()
-    from eval.trial import TABLE1_CELLS, trial_seed
-
-    cells = {c.key: c for c in TABLE1_CELLS}
-    if args.cell not in cells:
-        parser.error(f"--cell must be one of {', '.join(cells)}")
-    if args.trials < 1 or args.workers < 1:
-        parser.error("--trials and --workers must be at least 1")
-    seeds = [trial_seed(args.seed, cells[args.cell], i) for i in range(args.trials)]
-    start = time.perf_counter()
-    with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
-        jobs = pool.map(run_one, [args.variant] * len(seeds), [args.cell] * len(seeds), seeds)
-        results = list(tqdm(jobs, total=len(seeds), desc=f"{args.variant} {args.cell}", unit="trial"))
+    args, seeds = parse_variant_args(__doc__.split("\n")[0], VARIANTS)
+    results, wall = run_variant_trials(run_one, args, seeds)
     succeeded = [r["psm2_error_mm"] for r in results if r["ok"]]
     print(json.dumps({
         "variant": args.variant, "cell": args.cell, "seed": args.seed, "trials": args.trials,
@@ -105,7 +84,7 @@ def main() -> None:
         "failed_trials": [[i, r["mode"], r["psm2_error_mm"]] for i, r in enumerate(results) if not r["ok"]],
         "mean_psm2_error_mm_of_successes": np.mean(succeeded, axis=0).round(2).tolist() if succeeded else None,
         "trials_backed_off": sum(r["backed_off"] for r in results), "trials_seated": sum(r["seated"] for r in results),
-        "wall_s": round(time.perf_counter() - start),
+        "wall_s": round(wall),
     }))  # fmt: skip
 
 

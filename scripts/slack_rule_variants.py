@@ -5,7 +5,8 @@
 
 Runs the first ``--trials`` trial seeds of ``--seed`` (as ``avsi-eval table1 --seed``; the
 README's choices used seed 7, which Table I never uses) of one cell with the U-Net perception,
-on 2 worker processes (a progress bar on stderr), and prints one JSON line: successes, D and S,
+on ``--workers`` processes (default 2; a progress bar on stderr), and prints one JSON line:
+successes, D and S,
 the failed trials, the largest PSM1 grip load seen while the scripted controller eases PSM1 (the
 rule's window), and in how many trials a load-gated variant pushed. Each variant is
 :class:`policies.demonstrations.SlackWhileStraightening` (a full push on PSM1's x, on its
@@ -25,15 +26,11 @@ accumulated path, while the scripted PSM1 x command is below -0.05 in the insert
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import time
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 
 import numpy as np
-from tqdm import tqdm
+from dev_trials import parse_variant_args, run_variant_trials
 
 VARIANTS: dict[str, dict] = {
     "plain": {"alpha": 0.15},
@@ -106,29 +103,15 @@ def run_one(variant: str, cell_key: str, seed: int) -> tuple[bool, str | None, f
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--variant", required=True, choices=["scripted", *VARIANTS])
-    parser.add_argument("--cell", required=True, help="a Table I cell key, e.g. dilation_screw/0deg/14mm")
-    parser.add_argument("--trials", type=int, default=100)
-    parser.add_argument("--seed", type=int, default=7, help="base seed of the trial seeds (default 7: not Table I's)")
-    args = parser.parse_args()
-    from eval.trial import TABLE1_CELLS, trial_seed
-
-    cells = {c.key: c for c in TABLE1_CELLS}
-    if args.cell not in cells:
-        parser.error(f"--cell must be one of {', '.join(cells)}")
-    seeds = [trial_seed(args.seed, cells[args.cell], i) for i in range(args.trials)]
-    start = time.perf_counter()
-    with ProcessPoolExecutor(2, mp_context=get_context("spawn")) as pool:
-        jobs = pool.map(run_one, [args.variant] * len(seeds), [args.cell] * len(seeds), seeds)
-        results = list(tqdm(jobs, total=len(seeds), desc=f"{args.variant} {args.cell}", unit="trial"))
+    args, seeds = parse_variant_args(__doc__.split("\n")[0], VARIANTS)
+    results, wall = run_variant_trials(run_one, args, seeds)
     fails = [[i, mode] for i, (ok, mode, _, _) in enumerate(results) if not ok]
     print(json.dumps({
         "variant": args.variant, "cell": args.cell, "seed": args.seed, "trials": args.trials,
         "successes": sum(r[0] for r in results), "D": sum(r[1] == "D" for r in results),
         "S": sum(r[1] == "S" for r in results), "failed_trials": fails,
         "max_window_load_n": round(max(r[2] for r in results), 2), "trials_pushed": sum(r[3] > 0 for r in results),
-        "wall_s": round(time.perf_counter() - start),
+        "wall_s": round(wall),
     }))  # fmt: skip
 
 
