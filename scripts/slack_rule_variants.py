@@ -6,9 +6,8 @@
 Runs the first ``--trials`` trial seeds of ``--seed`` (as ``avsi-eval table1 --seed``; the
 README's choices used seed 7, which Table I never uses) of one cell with the U-Net perception,
 on ``--workers`` processes (default 2; a progress bar on stderr), and prints one JSON line:
-successes, D and S,
-the failed trials, the largest PSM1 grip load seen while the scripted controller eases PSM1 (the
-rule's window), and in how many trials a load-gated variant pushed. Each variant is
+successes, D and S, the failed trials, the largest PSM1 grip load seen while the scripted
+controller eases PSM1 (the rule's window), and in how many trials a load-gated variant pushed. Each variant is
 :class:`policies.demonstrations.SlackWhileStraightening` (a full push on PSM1's x, on its
 accumulated path, while the scripted PSM1 x command is below -0.05 in the insertion) with:
 
