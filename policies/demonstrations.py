@@ -236,8 +236,8 @@ class SlackBackOffAndSeat(SlackForWideScrew):
       ``min_load`` newtons, PSM2 moves along world -x (a full push on its accumulated path)
       until its path offset is ``max_back_off`` metres that way. The offset then stays: it
       corrects the error the load revealed.
-    - **S:** the shunts that ended outside the lumen had PSM2's error upward (mean +0.5 mm
-      against -0.1 mm): the screw ended with the leading end caught at the rim, and it came
+    - **S:** the shunts that ended outside the lumen had PSM2's error upward (mean +0.49 mm
+      against -0.07 mm): the screw ended with the leading end caught at the rim, and it came
       out when the jaws opened. So while PSM2 screws (its scripted rotation about the fitted
       rim normal over :data:`SCREW_RATE`), it moves along world -z until its path offset is
       ``extra_depth`` metres down.
