@@ -255,7 +255,9 @@ class SlackBackOffAndSeat(SlackForWideScrew):
     100). The screw test also passes briefly in some trials before the screw (PSM2 turning
     into the rim frame), so up to about 0.6 mm of the seat can come early. SAC's actor cloned
     from this rule (``sac_psm2_demo``) pushed PSM2 down at the insertion's start and with some
-    8 mm shunts, and was not shipped.
+    8 mm shunts, and was not shipped. On held-out seed 4 the rule itself had 89 of 100 at
+    0 deg / 14 mm against the scripted controller's 90, its trials 1.6 s longer: the dev gain
+    did not hold.
     """
 
     NAME = "slack_back_off_and_seat"
