@@ -169,10 +169,13 @@ class SlackForWideShunts(SlackWhileStraightening):
             raise ValueError(f"min_shunt_od must be positive (m), got {min_shunt_od}")
         self.min_shunt_od = float(min_shunt_od)
 
+    def wide(self, obs: np.ndarray) -> np.ndarray:
+        """Which observations (rows) have a shunt wider than ``min_shunt_od``."""
+        return obs[:, OBS_LAYOUT["shunt_od"][0]] * FEATURE_SCALE > self.min_shunt_od
+
     def actions(self, obs: np.ndarray) -> np.ndarray:
-        wide = obs[:, OBS_LAYOUT["shunt_od"][0]] * FEATURE_SCALE > self.min_shunt_od
         action = super().actions(obs)
-        action[~wide] = 0.0
+        action[~self.wide(obs)] = 0.0
         return action
 
 
@@ -297,10 +300,9 @@ class SlackBackOffAndSeat(SlackForWideScrew):
 
     def actions(self, obs: np.ndarray) -> np.ndarray:
         action = super().actions(obs)
-        wide = obs[:, OBS_LAYOUT["shunt_od"][0]] * FEATURE_SCALE > self.min_shunt_od
         normal = obs[:, slice(*OBS_LAYOUT["rim_normal"])]
         upright = normal[:, 2] >= self.min_normal_z
-        acting = (obs[:, INSERTION_STAGE] > 0.5) & wide & (obs[:, self.screw_index] > 0.5) & upright
+        acting = (obs[:, INSERTION_STAGE] > 0.5) & self.wide(obs) & (obs[:, self.screw_index] > 0.5) & upright
         psm2_offset = obs[:, -N_OFFSET_AXES:] * FEATURE_SCALE  # the last arm's path offset, cm -> m
         dragged = obs[:, PSM1_LOAD] * FORCE_SCALE > self.min_load
         back_off = acting & dragged & (-psm2_offset[:, 0] < self.max_back_off)
