@@ -71,8 +71,8 @@ def render_frames(renderer: mujoco.Renderer, model: mujoco.MjModel, data: mujoco
     renderer.disable_segmentation_rendering()
     obj_id, obj_type = seg[..., 0], seg[..., 1]
     labels = np.zeros(obj_id.shape, dtype=np.uint8)
-    is_geom = (obj_type == mujoco.mjtObj.mjOBJ_GEOM) & (obj_id >= 0)
+    is_geom = (obj_type == int(mujoco.mjtObj.mjOBJ_GEOM)) & (obj_id >= 0)
     labels[is_geom] = _label_table(model)[obj_id[is_geom]]
-    labels[obj_type == mujoco.mjtObj.mjOBJ_FLEX] = VESSEL
+    labels[obj_type == int(mujoco.mjtObj.mjOBJ_FLEX)] = VESSEL
     h, w = depth.shape
     return CameraFrames(rgb, depth, labels, camera_intrinsics(model, camera, w, h), camera_extrinsics(data, camera))

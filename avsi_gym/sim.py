@@ -11,6 +11,7 @@ arm's calibration offset, exactly as a cable-driven dVRK's kinematics would.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import mujoco
@@ -400,6 +401,18 @@ class AVSISim:
         T = self.tip_pose_actual(name)
         T[:3, 3] -= self.arms[name].calibration_offset
         return T
+
+    def data_with_shunt_arm_moved(self, shift: np.ndarray) -> mujoco.MjData:
+        """A copy of the current state, for rendering only, with PSM2's tool and the shunt
+        it holds moved by ``shift`` (m, world frame); the physics' own state is untouched."""
+        data = copy.copy(self.data)
+        q = self.model.jnt_qposadr
+        for axis, delta in zip("xyz", np.asarray(shift, dtype=float)):
+            data.qpos[q[self.model.joint(f"psm2_{axis}").id]] += delta
+        if self.shunt_held:
+            data.qpos[self.shunt_free_qpos : self.shunt_free_qpos + 3] += shift
+        mujoco.mj_kinematics(self.model, data)
+        return data
 
     def jaw_angle(self, name: str) -> float:
         return 2.0 * float(self.data.qpos[self.jaw_qpos[name]])

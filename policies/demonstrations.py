@@ -19,6 +19,7 @@ The rules (:data:`DEMONSTRATIONS`):
 | ``slack_for_wide_shunts`` | PSM1 world x, -1 | as above, with shunts over 11 mm only | the same slips, without touching 8 mm rims, which are not at risk |
 | ``slack_for_wide_screw`` | PSM1 world x, -1 | as above, when the controller's plan (observed) has the screw | the slips come with the screw; without one the slack only moves failures |
 | ``slack_back_off_and_seat`` | as above; and PSM2 world x, -1, up to 3 mm; PSM2 world z, -1, up to 2 mm | as above; x while PSM1's load is over 4.5 N, z while PSM2 screws | PSM2's unseen calibration error: a shunt in too far toward PSM1 drags the rim (the load shows it), one too high is caught at the rim |
+| ``slack_and_tool_offset`` | as ``slack_for_wide_screw``; and PSM2 world x, y, z, its path moved by minus the measured tool offset | the insertion (the offset: any shunt, any plan) | PSM2's calibration error, measured by the camera (``observe_tool_offset``) |
 | ``seat_deeper_while_screwing`` | PSM2 translation, along the rim's inward normal, up to 4 mm | PSM2 screws a shunt under 11 mm | the released 8 mm shunt tumbled in a 30 deg lumen (a simulator fault, since fixed) |
 
 Each rule also names the residual it was measured on (its ``MEASURED_ON``), so
@@ -41,10 +42,12 @@ from policies.residual import (
     FEATURE_SCALE,
     FORCE_SCALE,
     N_OFFSET_AXES,
+    N_TOOL_OFFSET,
     PATH_OFFSET_LIMIT,
     PLAN_FIELDS,
     plan_index,
     residual_observation_space,
+    tool_offset_index,
 )
 
 PSM1_X = 0
@@ -65,7 +68,7 @@ class PathRule:
         self.n_action = len(action_dims)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.n_action,), dtype=np.float32)
         self.observation_space: spaces.Box | None = None  # known once the residual is (from_residual_config)
-        self.observe_forces = self.observe_plan = False
+        self.observe_forces = self.observe_plan = self.observe_tool_offset = False
 
     @classmethod
     def from_residual_config(cls, config: dict[str, Any], **kwargs: Any):
@@ -75,7 +78,10 @@ class PathRule:
                              f"(got task {config.get('task')!r}, accumulate={config.get('accumulate')})")  # fmt: skip
         rule = cls(config["action_dims"], **kwargs)
         rule.observe_forces, rule.observe_plan = bool(config.get("observe_forces")), bool(config.get("observe_plan"))
-        rule.observation_space = residual_observation_space(2 * ARM_ACTION_DIM, rule.observe_forces, True, rule.observe_plan)
+        rule.observe_tool_offset = bool(config.get("observe_tool_offset"))
+        rule.observation_space = residual_observation_space(
+            2 * ARM_ACTION_DIM, rule.observe_forces, True, rule.observe_plan, rule.observe_tool_offset
+        )
         return rule
 
     def predict(self, observation: np.ndarray, state: Any = None, episode_start: Any = None,
@@ -313,6 +319,66 @@ class SlackBackOffAndSeat(SlackForWideScrew):
         return action
 
 
+class SlackAndToolOffset(SlackForWideScrew):
+    """:class:`SlackForWideScrew`; and PSM2's path moved by minus its calibration error as the camera measures it.
+
+    Why: the failures left at 14 mm follow PSM2's calibration error (``p_actual - p_believed``),
+    which the controller cannot see (README, "Residual RL"). With it set to 0 (an oracle: the
+    same episodes, PSM2 calibrated exactly), the scripted controller had 93 of 100 dev trials at
+    0 deg / 14 mm (D 3, S 4) against 86 (D 8, S 6). A residual that observes the error as the
+    camera measures it (``observe_tool_offset``: render-and-compare of the shunt, once at
+    reset, :mod:`avsi_gym.perception.tool`) can take it out of the controller's path: in the
+    insertion stage, this rule drives PSM2's accumulated path offset to minus the measured
+    offset, a proportional push on each world axis (full while the gap is over one step,
+    ``alpha * max_speed * control_dt``), so the shunt runs the path the controller planned.
+    It acts on every shunt and plan (a calibration error misplaces an 8 mm shunt too); the
+    slack stays as ``slack_for_wide_screw``'s.
+    """
+
+    NAME = "slack_and_tool_offset"
+    MEASURED_ON: dict[str, Any] = {
+        **SlackForWideScrew.MEASURED_ON,
+        # PSM2 x, y, z up to 3.75 mm/s: a 1 mm error is taken out in 0.3 s, and a push inside the
+        # deadband (0.5, half a step: 0.075 mm) ends the correction.
+        "alpha": [0.15] + [0.0] * (ARM_ACTION_DIM - 1) + [0.15] * 3 + [0.0] * (ARM_ACTION_DIM - 3),
+        "action_dims": [PSM1_X, *PSM2_TRANSLATION],
+        "observe_tool_offset": True,
+        "deadband": 0.5,
+    }
+    """As ``slack_for_wide_screw``'s, with PSM2's translation driven and its measured tool offset observed."""
+
+    def __init__(self, action_dims: Sequence[int], push: float = -1.0, threshold: float = -0.05,
+                 min_shunt_od: float = 11.0e-3, step_m: float = 0.15e-3) -> None:  # fmt: skip
+        super().__init__(action_dims, push, threshold, min_shunt_od)
+        dims = [int(d) for d in action_dims]
+        if not set(PSM2_TRANSLATION) <= set(dims):
+            raise ValueError(f"{self.NAME} drives PSM2's translation (actions {list(PSM2_TRANSLATION)}) too; "
+                             f"the residual acts on {dims}")  # fmt: skip
+        if not step_m > 0.0:
+            raise ValueError(f"step_m must be positive (m per unit push), got {step_m}")
+        self.psm2_index = [dims.index(d) for d in PSM2_TRANSLATION]
+        self.step_m = float(step_m)
+
+    @classmethod
+    def from_residual_config(cls, config: dict[str, Any], **kwargs: Any):
+        rule = super().from_residual_config(config, **kwargs)
+        if not rule.observe_tool_offset:
+            raise ValueError(f"{cls.NAME} needs a residual that observes PSM2's tool offset (observe_tool_offset=True)")
+        start = tool_offset_index(2 * ARM_ACTION_DIM, rule.observe_forces, rule.observe_plan)
+        rule.tool_slice = slice(start, start + N_TOOL_OFFSET)
+        return rule
+
+    def actions(self, obs: np.ndarray) -> np.ndarray:
+        action = super().actions(obs)
+        measured = obs[:, self.tool_slice] * FEATURE_SCALE  # p_seen - p_believed, cm -> m
+        psm2_offset = obs[:, -N_OFFSET_AXES:] * FEATURE_SCALE  # the last arm's path offset, cm -> m
+        gap = -measured - psm2_offset
+        push = np.clip(gap / self.step_m, -1.0, 1.0)
+        inserting = obs[:, INSERTION_STAGE] > 0.5
+        action[:, self.psm2_index] = np.where(inserting[:, None], push, 0.0)
+        return action
+
+
 class SeatDeeperWhileScrewing(PathRule):
     """Screw a small shunt deeper into the lumen before it is released.
 
@@ -370,7 +436,8 @@ class SeatDeeperWhileScrewing(PathRule):
 
 DEMONSTRATIONS: dict[str, type[PathRule]] = {
     rule.NAME: rule
-    for rule in (SlackWhileStraightening, SlackForWideShunts, SlackForWideScrew, SlackBackOffAndSeat, SeatDeeperWhileScrewing)
+    for rule in (SlackWhileStraightening, SlackForWideShunts, SlackForWideScrew, SlackBackOffAndSeat, SlackAndToolOffset,
+                 SeatDeeperWhileScrewing)
 }
 """Demonstration rules by the name ``avsi-train``'s ``demo_policy`` gives."""
 
@@ -393,6 +460,7 @@ def demonstration_policy(name: str) -> tuple[PathRule, dict[str, Any]]:
 __all__ = [
     "DEMONSTRATIONS",
     "PathRule",
+    "SlackAndToolOffset",
     "SlackBackOffAndSeat",
     "SeatDeeperWhileScrewing",
     "SlackForWideScrew",

@@ -76,6 +76,12 @@ PATH_OFFSET_LIMIT = 5.0 * MM
 N_OFFSET_AXES = 3
 """Per driven arm, the path offset a residual with ``accumulate`` sees (world x, y, z, cm)."""
 
+N_TOOL_OFFSET = 3
+"""A residual with ``observe_tool_offset`` sees PSM2's calibration error as the camera measures it
+(``AVSIEnv.measure_tool_offset``: ``p_seen - p_believed`` of the shunt, world x, y, z, cm)."""
+TOOL_OFFSET_BOUND = 1.0
+"""Bound of each measured tool-offset entry in the observation space, cm (10 mm; the errors are about 1 mm)."""
+
 ABLATIONS = ("no_dilation", "dilation_only")
 """Table I's ablations a residual can train on too (``ablation_fraction``), equally likely."""
 ABLATION_STREAM = 0x61626C
@@ -114,14 +120,16 @@ def residual_observation(
     forces: np.ndarray | None = None,
     offsets: np.ndarray | None = None,
     plan: np.ndarray | None = None,
+    tool_offset: np.ndarray | None = None,
 ) -> np.ndarray:
     """What the residual agent sees: the AVSI observation with its points taken
     relative to the fitted rim centre and its lengths in centimetres, followed by
     the scripted action, when given the grip forces (N, see
     :meth:`avsi_gym.envs.base.AVSIEnv.grip_forces`) over :data:`FORCE_SCALE`, when
-    given the controller's plan (:func:`plan_features`) as it is, and when given
-    the path offsets (m, :class:`PathOffsets`) in centimetres. Works on one
-    observation or a batch (rows)."""
+    given the controller's plan (:func:`plan_features`) as it is, when given PSM2's
+    measured tool offset (m, :meth:`avsi_gym.envs.base.AVSIEnv.measure_tool_offset`)
+    in centimetres, and when given the path offsets (m, :class:`PathOffsets`) in
+    centimetres. Works on one observation or a batch (rows)."""
     o = np.array(obs, dtype=np.float64, ndmin=2)
     a0, a1 = OBS_LAYOUT["rim_centre"]
     centre = o[:, a0:a1].copy()
@@ -136,6 +144,8 @@ def residual_observation(
         parts.append(np.array(forces, dtype=np.float64, ndmin=2) / FORCE_SCALE)
     if plan is not None:
         parts.append(np.broadcast_to(np.array(plan, dtype=np.float64, ndmin=2), (len(o), len(PLAN_FIELDS))))
+    if tool_offset is not None:
+        parts.append(np.array(tool_offset, dtype=np.float64, ndmin=2) / FEATURE_SCALE)
     if offsets is not None:
         parts.append(np.array(offsets, dtype=np.float64, ndmin=2) / FEATURE_SCALE)
     out = np.concatenate(parts, axis=1)
@@ -152,12 +162,18 @@ def plan_index(n_action: int, observe_forces: bool) -> int:
     return OBS_DIM + n_action + (N_FORCES if observe_forces else 0)
 
 
+def tool_offset_index(n_action: int, observe_forces: bool, observe_plan: bool) -> int:
+    """Where PSM2's measured tool offset starts in a residual observation with ``observe_tool_offset``."""
+    return plan_index(n_action, observe_forces) + (len(PLAN_FIELDS) if observe_plan else 0)
+
+
 def residual_observation_space(
-    n_action: int, observe_forces: bool = False, accumulate: bool = False, observe_plan: bool = False
+    n_action: int, observe_forces: bool = False, accumulate: bool = False, observe_plan: bool = False,
+    observe_tool_offset: bool = False,
 ) -> spaces.Box:
     """Bounds of :func:`residual_observation` for an ``n_action``-wide base action,
-    with the grip forces or without, with the controller's plan or without, with the
-    path offsets (``accumulate``) or without."""
+    with the grip forces or without, with the controller's plan or without, with
+    PSM2's measured tool offset or without, with the path offsets (``accumulate``) or without."""
     low, high = observation_bounds()
     for name in RELATIVE_FIELDS:  # a difference of two bounded points
         b0, b1 = OBS_LAYOUT[name]
@@ -169,11 +185,13 @@ def residual_observation_space(
     assert low.shape == (OBS_DIM,)
     n_forces = N_FORCES if observe_forces else 0
     n_plan = len(PLAN_FIELDS) if observe_plan else 0
+    n_tool = N_TOOL_OFFSET if observe_tool_offset else 0
     n_offsets = N_OFFSET_AXES * (n_action // ARM_ACTION_DIM) if accumulate else 0
     offset_bound = PATH_OFFSET_LIMIT / FEATURE_SCALE
-    low = np.concatenate([low, -np.ones(n_action), np.zeros(n_forces + n_plan), np.full(n_offsets, -offset_bound)])
+    low = np.concatenate([low, -np.ones(n_action), np.zeros(n_forces + n_plan), np.full(n_tool, -TOOL_OFFSET_BOUND),
+                          np.full(n_offsets, -offset_bound)])  # fmt: skip
     high = np.concatenate([high, np.ones(n_action), np.full(n_forces, FORCE_BOUND), np.ones(n_plan),
-                           np.full(n_offsets, offset_bound)])  # fmt: skip
+                           np.full(n_tool, TOOL_OFFSET_BOUND), np.full(n_offsets, offset_bound)])  # fmt: skip
     return spaces.Box(low, high, dtype=np.float64)
 
 
@@ -326,7 +344,8 @@ class ResidualWrapper(gym.Wrapper):
     relative to the fitted rim centre and its lengths in centimetres
     (`residual_observation`), followed by the scripted action the residual will
     be added to; with `observe_forces=True`, `(40 + n,)`: the two grip forces follow;
-    with `observe_plan=True` two more entries, the controller's plan, follow them.
+    with `observe_plan=True` two more entries, the controller's plan, follow them;
+    with `observe_tool_offset=True` three more, PSM2's calibration error as the camera measures it.
 
     | index     | observation                          | unit | source |
     |-----------|--------------------------------------|------|--------|
@@ -335,6 +354,7 @@ class ResidualWrapper(gym.Wrapper):
     | 38+n      | `observe_forces` only: force on PSM1's grasp of the rim (0 when not holding; it slips above 7 N) | 10 N | `AVSIEnv.grip_forces` |
     | 39+n      | `observe_forces` only: force on PSM2's grip of the shunt (0 once released) | 10 N | as above |
     | next 2    | `observe_plan` only: 1 if this episode's controller dilates, 1 if it screws (else 0; Table I's ablations) | - | `plan_features` |
+    | next 3    | `observe_tool_offset` only: PSM2's calibration error (`p_seen - p_believed` of the shunt, world x, y, z), measured once at reset (0 if the shunt was not seen) | cm | `AVSIEnv.measure_tool_offset` |
     | last 3 per arm | `accumulate` only: each driven arm's path offset (world x, y, z) | cm | `PathOffsets` |
 
     The base observation (in metres there):
@@ -383,6 +403,7 @@ class ResidualWrapper(gym.Wrapper):
     | `reward_weights`  | None     | `RewardWeights` (or a dict of its fields) for the shaped reward |
     | `observe_forces`  | False    | append the two grip forces to the observation |
     | `observe_plan`    | False    | append the controller's plan (dilate, screw) to the observation |
+    | `observe_tool_offset` | False | append PSM2's calibration error as the camera measures it at reset (`avsi_gym.perception.tool`) |
     | `compact_action`  | False    | act only on the dimensions with `alpha > 0` |
     | `ablation_fraction` | 0.0    | share of episodes that are one of Table I's ablations (above) |
     | `accumulate`      | False    | translation residuals add up into a path offset (above) |
@@ -392,7 +413,7 @@ class ResidualWrapper(gym.Wrapper):
     * v0: initial release (relative, centimetre observation; slip penalty; PSM1 scripted in insertion).
       `observe_forces`, `compact_action`, `ablation_fraction` and `accumulate` added later, off
       by default (the default observation, action and episodes are unchanged). `deadband`
-      added later, 0 by default (no change); then `observe_plan`, off by default.
+      added later, 0 by default (no change); then `observe_plan`, then `observe_tool_offset`, off by default.
     """
 
     def __init__(
@@ -408,6 +429,7 @@ class ResidualWrapper(gym.Wrapper):
         accumulate: bool = False,
         deadband: float = 0.0,
         observe_plan: bool = False,
+        observe_tool_offset: bool = False,
     ) -> None:
         super().__init__(env)
         self.deadband = check_deadband(deadband)
@@ -433,9 +455,11 @@ class ResidualWrapper(gym.Wrapper):
         self.accumulate = bool(accumulate)
         self.path = PathOffsets.for_env(env) if self.accumulate else None
         self.observe_plan = bool(observe_plan)
+        self.observe_tool_offset = bool(observe_tool_offset)
         self.observation_space = residual_observation_space(
-            self.n_action, self.observe_forces, self.accumulate, self.observe_plan
+            self.n_action, self.observe_forces, self.accumulate, self.observe_plan, self.observe_tool_offset
         )
+        self._tool_offset = np.zeros(N_TOOL_OFFSET) if self.observe_tool_offset else None  # reset() measures it
         self._base_action = np.zeros(self.n_action, dtype=np.float32)
         self._plan = plan_features(self.scripted_config) if self.observe_plan else None  # reset() sets each episode's
 
@@ -449,7 +473,7 @@ class ResidualWrapper(gym.Wrapper):
         action, _ = self.scripted.predict(scripted_obs, episode_start=[starting], deterministic=True)
         self._base_action = np.clip(action, -1.0, 1.0).astype(np.float32)
         forces = np.array(self.env.unwrapped.grip_forces()) if self.observe_forces else None
-        return residual_observation(obs, self._base_action, forces, offsets, self._plan)
+        return residual_observation(obs, self._base_action, forces, offsets, self._plan, self._tool_offset)
 
     def _draw_experiment(self, seed: int | None) -> str | None:
         """This episode's ablation (one of :data:`ABLATIONS`), or None: the configured controller's episode."""
@@ -474,6 +498,8 @@ class ResidualWrapper(gym.Wrapper):
         self.scripted.reset()
         if self.observe_plan:  # the plan is the episode's: it changes only with an ablation draw
             self._plan = plan_features(self.scripted.config)
+        if self.observe_tool_offset:  # after every draw of the reset, so the episode is the one without it
+            self._tool_offset = self.env.unwrapped.measure_tool_offset().offset
         res_obs = self._observe(obs, starting=True)
         self.shaped.reset(self.env.unwrapped)
         experiment = experiment_of(self.scripted.config)
@@ -516,6 +542,7 @@ class ResidualWrapper(gym.Wrapper):
             "accumulate": self.accumulate,
             "deadband": self.deadband,
             "observe_plan": self.observe_plan,
+            "observe_tool_offset": self.observe_tool_offset,
         }
 
 
@@ -542,6 +569,7 @@ def make_residual_env(
     accumulate: bool = False,
     deadband: float = 0.0,
     observe_plan: bool = False,
+    observe_tool_offset: bool = False,
     **env_kwargs: Any,
 ) -> ResidualWrapper:
     """Entry point of the registered residual ids: ``gym.make(base_id, **env_kwargs)`` wrapped.
@@ -555,7 +583,7 @@ def make_residual_env(
     env = gym.make(base_id, disable_env_checker=True, **env_kwargs)
     return ResidualWrapper(
         env, alpha, scripted_config, reward, reward_weights, observe_forces, compact_action, ablation_fraction, accumulate,
-        deadband, observe_plan,
+        deadband, observe_plan, observe_tool_offset,
     )
 
 

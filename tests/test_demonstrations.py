@@ -19,6 +19,7 @@ from policies.demonstrations import (
     INSERTION_STAGE,
     PSM2_TRANSLATION,
     SeatDeeperWhileScrewing,
+    SlackAndToolOffset,
     SlackBackOffAndSeat,
     SlackForWideScrew,
     SlackForWideShunts,
@@ -225,6 +226,50 @@ def test_psm2_rule_moves_psm2_in_a_real_14mm_trial_and_leaves_8mm_ones_alone():
             psm2_offset = policy.path.flat()[0, 3:]
             assert loaded != scripted and -3.0e-3 - 1e-9 <= psm2_offset[0] <= 0.0
             assert psm2_offset[2] == pytest.approx(-2.0e-3, abs=0.31e-3)  # within one step (7.5 mm/s * 0.04 s)
+
+
+def test_tool_offset_rule_drives_psm2s_path_to_minus_the_measured_offset_in_the_insertion():
+    rule = make_demonstration("slack_and_tool_offset", SlackAndToolOffset.MEASURED_ON)
+    screw_rule = make_demonstration("slack_for_wide_screw", SlackForWideScrew.MEASURED_ON)
+    n, rng = 3000, np.random.default_rng(4)
+    obs = observations(n, seed=4)
+    obs[:, OBS_LAYOUT["shunt_od"][0]] = rng.choice([0.8, 1.4], size=n)
+    forces, plan = rng.uniform(0.0, 0.8, size=(n, 2)), rng.integers(2, size=(n, 2)).astype(float)
+    tool_cm = rng.normal(size=(n, 3)) * 0.06  # PSM2's measured error: about 0.6 mm per axis
+    obs[:, -3:] = rng.normal(size=(n, 3)) * 0.06  # its path offset so far
+    full = np.concatenate([obs[:, : OBS_DIM + 14], forces, plan, tool_cm, obs[:, OBS_DIM + 14 :]], axis=1)
+    assert full.shape[1:] == rule.observation_space.shape
+    action, _ = rule.predict(full)
+    assert action.shape == (n, 4)
+    without_tool = np.delete(full, np.s_[OBS_DIM + 18 : OBS_DIM + 21], axis=1)
+    np.testing.assert_array_equal(action[:, :1], screw_rule.predict(without_tool)[0])  # PSM1: the slack as before
+    gap_m = (-tool_cm - obs[:, -3:]) * 0.01
+    inserting = obs[:, INSERTION_STAGE] == 1.0
+    expected = np.where(inserting[:, None], np.clip(gap_m / 0.15e-3, -1.0, 1.0), 0.0)
+    np.testing.assert_allclose(action[:, 1:], expected, rtol=1e-6, atol=1e-7)
+    assert (np.abs(expected) == 1.0).any() and ((np.abs(expected) > 0) & (np.abs(expected) < 1.0)).any()
+    with pytest.raises(ValueError, match="observe_tool_offset=True"):
+        make_demonstration("slack_and_tool_offset", SlackForWideScrew.MEASURED_ON | {"action_dims": [0, 7, 8, 9]})
+    with pytest.raises(ValueError, match="drives PSM2's translation"):
+        SlackAndToolOffset([0, 7, 9])
+    with pytest.raises(ValueError, match="step_m"):
+        SlackAndToolOffset([0, 7, 8, 9], step_m=0.0)
+
+
+def test_tool_offset_rule_takes_psm2s_calibration_error_out_of_its_path_in_real_trials():
+    """Through avsi-eval's loader, which measures the offset at the episode's start: PSM2's path
+    ends at minus the measured offset (within the deadband's half step) and the measurement is
+    the calibration error within 0.05 mm, with 8 mm shunts too."""
+    for shunt_od_mm in (8, 14):
+        env = gym.make("AVSI/ShuntInsertion-v0", shunt_od_mm=shunt_od_mm, perception="oracle")
+        policy = make_policy("demo:slack_and_tool_offset", env, "dilation_screw")
+        run_episode(env, policy, seed=6)
+        error = env.unwrapped.sim.arms["psm2"].calibration_offset
+        env.close()
+        measured = policy.tool_offset[0]
+        np.testing.assert_allclose(measured, error, atol=0.05e-3)
+        assert np.abs(error).max() > 0.3e-3
+        np.testing.assert_allclose(policy.path.flat()[0, 3:], -measured, atol=0.5 * 0.15e-3 + 1e-9)
 
 
 def test_seating_rule_moves_psm2_inward_only_while_it_screws_a_small_shunt():

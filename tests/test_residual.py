@@ -560,6 +560,49 @@ def test_force_observing_compact_model_loads_and_is_the_baseline_at_zero(tmp_pat
         load_policy(path, env)
 
 
+def test_tool_offset_observing_residual_is_the_baseline_at_zero_and_sees_the_measured_offset(baseline, tmp_path):
+    env = gym.make("AVSI/DilationResidual-v0", observe_tool_offset=True, randomize=True, **ORACLE)
+    assert env.observation_space.shape == (OBS_DIM + 7 + 3,)
+    observations, infos, _ = residual_episode(env, SEED, lambda obs: np.zeros(7, np.float32))
+    base = env.unwrapped
+    base.reset(seed=SEED)  # the wrapper measured right after this reset: so does this
+    tool_cm = observations[0][-3:]
+    np.testing.assert_array_equal(tool_cm, base.measure_tool_offset().offset / 0.01)
+    np.testing.assert_allclose(tool_cm * 0.01, base.sim.arms["psm2"].calibration_offset, atol=0.05e-3)
+    assert all(np.array_equal(o[-3:], tool_cm) for o in observations)  # measured once, seen all episode
+    # The measurement draws after the reset's draws: the episode is the plain one, bit for bit
+    # (on a randomised env, so the calibration error is not 0).
+    plain = gym.make("AVSI/DilationResidual-v0", randomize=True, **ORACLE)
+    p_obs, p_infos, _ = residual_episode(plain, SEED, lambda obs: np.zeros(7, np.float32))
+    assert len(p_obs) == len(observations)
+    for a, b in zip(p_obs, observations):
+        np.testing.assert_array_equal(a, b[:-3])
+    for a, b in zip(p_infos, infos):
+        np.testing.assert_array_equal(a["total_action"], b["total_action"])
+    assert env.get_wrapper_attr("residual_config")()["observe_tool_offset"] is True
+    # A saved model with it loads in avsi-eval (which measures at each episode's start) and is
+    # refused where nothing can measure the offset (the dVRK runner's context).
+    hp = train_residual.load_hyperparams("sac", "AVSI/DilationResidual-v0")
+    hp.algo_kwargs.update(buffer_size=100, policy_kwargs="dict(net_arch=[16])")
+    path = tmp_path / "tool.zip"
+    train_residual.create_model("sac", env, hp, seed=0).save(path)
+    path.with_suffix(".json").write_text(json.dumps({"algo": "sac", "residual": env.get_wrapper_attr("residual_config")()}))
+    dilation = gym.make("AVSI/Dilation-v0", randomize=True, **ORACLE)
+    scripted = run_episode(dilation, make_policy("scripted", dilation, "dilation_screw"), seed=SEED)
+    policy = make_policy(str(path), dilation, "dilation_screw")
+    assert run_episode(dilation, policy, seed=SEED) == scripted
+    np.testing.assert_array_equal(policy.tool_offset[0], tool_cm * 0.01)
+    from avsi_gym.dvrk.runner import PolicyContext
+
+    with pytest.raises(PolicyLoadError, match=r"tool\.zip.*tool offset.*measure_tool_offset"):
+        load_policy(path, PolicyContext.for_trial(0.008, 0.04, active_arms=("psm1",)))
+    path.with_suffix(".json").write_text(json.dumps({"algo": "sac", "residual": plain.get_wrapper_attr("residual_config")()}))
+    with pytest.raises(PolicyLoadError, match=r"tool\.zip.*observation space"):
+        load_policy(path, dilation)
+    for e in (env, plain, dilation):
+        e.close()
+
+
 def test_accumulating_model_loads_replays_its_path_offsets_and_is_refused_with_wrong_metadata(tmp_path):
     alpha = np.zeros(7, np.float32)
     alpha[2] = 0.2

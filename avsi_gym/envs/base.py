@@ -29,7 +29,8 @@ from avsi_gym.motion import (
 from avsi_gym.outcome import shunt_enclosure
 from avsi_gym.perception.frames import RGBDFrame
 from avsi_gym.perception.oracle import OraclePerception, RimEstimate, observe_points
-from avsi_gym.perception.render import ROI_CAMERA, capture, structured_light_depth
+from avsi_gym.perception.render import ROI_CAMERA, capture, depth_edges, structured_light_depth
+from avsi_gym.perception.tool import ToolOffsetEstimate, estimate_tool_offset, render_shunt
 from avsi_gym.scene.builder import camera_pose, vessel_frame
 from avsi_gym.scene.spec import DEG, MM, NoiseSpec, SceneSpec
 from avsi_gym.scene.vessel import RimIrregularity
@@ -202,6 +203,33 @@ class AVSIEnv(gym.Env):
             rgb = np.clip(rgb + rng.normal(scale=RGB_SENSOR_SIGMA, size=rgb.shape), 0, 255).astype(np.uint8)
             depth = structured_light_depth(depth, rng, self.noise.depth_sigma)
         return RGBDFrame(rgb, depth, cap.K, cap.T_world_cam)
+
+    def measure_tool_offset(self, rng: np.random.Generator | None = None) -> ToolOffsetEstimate:
+        """PSM2's calibration error (``p_actual - p_believed``, world, m) as the camera sees it.
+
+        Renders ``tool_cam`` (the paper's camera, cropped around the shunt at PSM2's start;
+        call it while PSM2 holds the shunt there, as after ``reset``) with the depth noise of
+        the rim frames, drawn from ``rng`` (default: the env's generator), and compares the
+        shunt's points with those of the shunt rendered where PSM2 reports it
+        (:func:`avsi_gym.perception.tool.estimate_tool_offset`). Nothing in the physics changes.
+        """
+        if self.sim is None:
+            raise RuntimeError("call reset() before measure_tool_offset()")
+        rng = self.np_random if rng is None else rng
+        px = self.scene.camera.roi_px
+        renderer = self._get_renderer(ROI_CAMERA, px, px)  # the rim frames' renderer: same size, other camera
+        model = self.sim.model
+        seen = render_shunt(renderer, model, self.sim.data)
+        depth = structured_light_depth(seen.depth, rng, self.noise.depth_sigma) if self.noise.enabled else seen.depth
+        # Where PSM2 reports the tip, less where it is: the shift that shows the scene as PSM2 believes it.
+        to_believed = self.sim.tip_pose("psm2")[:3, 3] - self.sim.tip_pose_actual("psm2")[:3, 3]
+
+        def expected_at(offset: np.ndarray) -> np.ndarray:
+            view = render_shunt(renderer, model, self.sim.data_with_shunt_arm_moved(to_believed + offset))
+            # The model's render loses the pixels the camera loses at edges, so the clouds compare like with like.
+            return view.cloud(np.where(depth_edges(view.depth), 0.0, view.depth) if self.noise.enabled else None)
+
+        return estimate_tool_offset(seen.cloud(depth), expected_at)
 
     def _settle(self, seconds: float) -> None:
         for _ in range(int(round(seconds / self.control_dt))):

@@ -182,9 +182,16 @@ def structured_light_depth(
     """
     depth = np.asarray(depth, dtype=np.float32)
     noisy = depth + rng.normal(size=depth.shape).astype(np.float32) * sigma_at_half_metre * (depth / 0.5) ** 2
-    local_max = cv2.dilate(depth, np.ones((3, 3), np.uint8))
-    local_min = cv2.erode(depth, np.ones((3, 3), np.uint8))
-    missing = (local_max - local_min) > EDGE_JUMP
+    missing = depth_edges(depth)
     missing |= rng.random(depth.shape) < dropout
     noisy[missing] = 0.0
     return noisy
+
+
+def depth_edges(depth: np.ndarray) -> np.ndarray:
+    """Pixels at a depth discontinuity (a jump over ``EDGE_JUMP`` within 3x3), where a
+    structured-light camera loses its pattern and returns no depth."""
+    depth = np.asarray(depth, dtype=np.float32)
+    local_max = cv2.dilate(depth, np.ones((3, 3), np.uint8))
+    local_min = cv2.erode(depth, np.ones((3, 3), np.uint8))
+    return (local_max - local_min) > EDGE_JUMP

@@ -85,6 +85,29 @@ def camera_pose(spec: SceneSpec) -> tuple[np.ndarray, np.ndarray]:
     return target + cam.distance * back, np.stack([x_axis, y_axis, back], axis=1)
 
 
+def shunt_start_centre(spec: SceneSpec) -> np.ndarray:
+    """Where the middle of the shunt's axis is, world frame, m, with PSM2 at its start position."""
+    sh = spec.shunt
+    return np.asarray(spec.psm2.start_position) + np.array([0.0, 0.0, sh.grip_offset - 0.5 * sh.length])
+
+
+def tool_camera_pose(spec: SceneSpec) -> tuple[np.ndarray, np.ndarray]:
+    """(p_world_cam, R_world_cam) of ``tool_cam``: the paper's camera turned toward the shunt
+    held at PSM2's start (a crop of the same sensor; MuJoCo cameras look along -z)."""
+    cam_pos, _ = camera_pose(spec)
+    back = cam_pos - shunt_start_centre(spec)
+    back /= np.linalg.norm(back)
+    x_axis = np.cross([0.0, 0.0, 1.0], back)  # horizontal, like the paper camera's x
+    x_axis /= np.linalg.norm(x_axis)
+    return cam_pos, np.stack([x_axis, np.cross(back, x_axis), back], axis=1)
+
+
+def tool_camera_fovy_deg(spec: SceneSpec) -> float:
+    """Field of view of ``tool_cam``: a square of ``CameraSpec.roi_size`` at the shunt's distance."""
+    distance = np.linalg.norm(camera_pose(spec)[0] - shunt_start_centre(spec))
+    return math.degrees(2.0 * math.atan(0.5 * spec.camera.roi_size / distance))
+
+
 def _arm_xml(arm: ArmSpec) -> str:
     name = arm.name
     rgba = "0.75 0.75 0.78 1"
@@ -280,6 +303,7 @@ def build_mjcf(spec: SceneSpec, irregularity: RimIrregularity | None = None) -> 
     mesh = build_vessel_mesh(spec.vessel, irregularity)
     vessel_bodies, flex, body_of = _vessel_bodies_xml(spec, mesh)
     cam_pos, cam_R = camera_pose(spec)
+    _, tool_R = tool_camera_pose(spec)
     cam = spec.camera
     grasp_eqs = []
     for k in range(mesh.rim_ring, mesh.rim_ring - GRASP_RINGS, -1):
@@ -323,6 +347,7 @@ def build_mjcf(spec: SceneSpec, irregularity: RimIrregularity | None = None) -> 
     <geom name="table" type="plane" size="0.3 0.3 0.01" material="table" contype="1" conaffinity="1"/>
     <camera name="paper_cam" pos="{_fmt(cam_pos)}" xyaxes="{_fmt(cam_R[:, 0])} {_fmt(cam_R[:, 1])}" fovy="{cam.fovy:g}"/>
     <camera name="rim_cam" pos="{_fmt(cam_pos)}" xyaxes="{_fmt(cam_R[:, 0])} {_fmt(cam_R[:, 1])}" fovy="{cam.roi_fovy_deg:.6g}"/>
+    <camera name="tool_cam" pos="{_fmt(cam_pos)}" xyaxes="{_fmt(tool_R[:, 0])} {_fmt(tool_R[:, 1])}" fovy="{tool_camera_fovy_deg(spec):.6g}"/>
     {vessel_bodies}
     {_arm_xml(spec.psm1)}
     {_arm_xml(spec.psm2)}

@@ -1,0 +1,108 @@
+"""Where the shunt is, as the camera sees it: PSM2's calibration error, measured.
+
+The paper trusts PSM2's kinematics for where the shunt is. A cable-driven arm is off by
+about a millimetre even after calibration (``NoiseSpec.calibration_sigma``), and in this
+simulator that error is behind most of the failures that remain at 14 mm (README,
+"Residual RL"). This module measures it the way a vision-guided robot would, by
+render-and-compare: the camera's depth points of the shunt are compared with the points
+the same camera would see of the shunt's model placed where PSM2 reports it, and the
+model is moved until the two clouds' centroids agree. Everything is in the world frame.
+
+The shunt's pixels come from the renderer's segmentation: on a real robot a shunt detector
+(trained as the paper's rim network was) would give them, and clear PVC gives a structured-
+light camera far worse depth than this simulator's independent per-pixel noise. So the
+estimate here is close to exact; treat any gain built on it as an upper bound of what a
+real tool tracker would give.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from avsi_gym.camera import camera_extrinsics, camera_intrinsics
+from avsi_gym.perception.deproject import cam_to_world, deproject
+
+TOOL_CAMERA = "tool_cam"
+"""The crop of the paper's camera around the shunt at PSM2's start (``scene.builder.tool_camera_pose``)."""
+MIN_SHUNT_POINTS = 200
+"""Fewer shunt points than this with a depth: the shunt is not seen well enough to measure."""
+REFINE_ITERATIONS = 3
+"""Render-and-compare rounds: the first removes nearly all of the error, the others the
+change of the visible surface with the offset."""
+
+
+@dataclass(frozen=True)
+class ToolOffsetEstimate:
+    """PSM2's calibration error as the camera measures it."""
+
+    offset: np.ndarray
+    """``p_seen - p_believed`` of the shunt, world frame, m (0 when not found)."""
+    n_points: int
+    """Shunt pixels with a depth in the camera's frame."""
+    found: bool
+
+
+SHUNT_GEOM = "shunt_wall"
+_WITHOUT_FLEXES = mujoco.MjvOption()
+_WITHOUT_FLEXES.flexgroup[:] = 0
+
+
+@dataclass(frozen=True)
+class ShuntView:
+    """One depth capture of a camera and the pixels where it sees the shunt."""
+
+    depth: np.ndarray  # (H, W) float32, metres along the optical axis
+    shunt: np.ndarray  # (H, W) bool
+    K: np.ndarray
+    T_world_cam: np.ndarray  # OpenCV axes
+
+    def cloud(self, depth: np.ndarray | None = None) -> np.ndarray:
+        """World points (N, 3) of the shunt's pixels that have a depth (in ``depth``, default this view's)."""
+        depth = self.depth if depth is None else depth
+        return cam_to_world(deproject(self.shunt, depth, self.K), self.T_world_cam)
+
+
+def render_shunt(renderer: mujoco.Renderer, model: mujoco.MjModel, data: mujoco.MjData, camera: str = TOOL_CAMERA) -> ShuntView:
+    """Depth and the shunt's pixels of ``camera`` (two render passes, no colour).
+
+    The vessel (a flex) is left out: it is far from the shunt at PSM2's start, and building
+    its thousands of triangles for the scene would take most of the time."""
+    renderer.update_scene(data, camera=camera, scene_option=_WITHOUT_FLEXES)
+    renderer.enable_depth_rendering()
+    depth = renderer.render().astype(np.float32)
+    renderer.disable_depth_rendering()
+    renderer.enable_segmentation_rendering()
+    seg = renderer.render()
+    renderer.disable_segmentation_rendering()
+    shunt = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & (seg[..., 0] == model.geom(SHUNT_GEOM).id)
+    h, w = depth.shape
+    return ShuntView(depth, shunt, camera_intrinsics(model, camera, w, h), camera_extrinsics(data, camera))
+
+
+def estimate_tool_offset(
+    seen: np.ndarray,
+    expected_at: Callable[[np.ndarray], np.ndarray],
+    iterations: int = REFINE_ITERATIONS,
+    min_points: int = MIN_SHUNT_POINTS,
+) -> ToolOffsetEstimate:
+    """Render-and-compare: the shift of the shunt's model that makes the centroid of the
+    points it shows the camera (``expected_at(shift)``, world, m) that of ``seen``.
+
+    A shift of the shunt moves its visible surface with it, so one round gets the offset
+    but for the part of the surface the shift hides or uncovers; each round renders the
+    model at the estimate so far.
+    """
+    seen = np.asarray(seen, dtype=np.float64)
+    offset = np.zeros(3)
+    if len(seen) < min_points:
+        return ToolOffsetEstimate(offset, len(seen), False)
+    for _ in range(iterations):
+        expected = np.asarray(expected_at(offset), dtype=np.float64)
+        if len(expected) < min_points:
+            return ToolOffsetEstimate(np.zeros(3), len(seen), False)
+        offset = offset + seen.mean(axis=0) - expected.mean(axis=0)
+    return ToolOffsetEstimate(offset, len(seen), True)

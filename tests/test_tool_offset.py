@@ -1,0 +1,92 @@
+"""PSM2's calibration error as the camera measures it (``avsi_gym.perception.tool``,
+``AVSIEnv.measure_tool_offset``): render-and-compare recovers a shift, the simulator's
+camera measures the error far below its size, and measuring leaves the episode as it was."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import avsi_gym  # noqa: F401  (registers the envs)
+from avsi_gym.perception.tool import MIN_SHUNT_POINTS, estimate_tool_offset
+from policies.scripted import ScriptedPolicy
+
+ORACLE = {"perception": "oracle", "randomize": True}
+
+
+def test_render_and_compare_recovers_the_shift_even_when_the_visible_surface_changes():
+    rng = np.random.default_rng(0)
+    surface = rng.normal(size=(2000, 3)) * 5e-3
+    shift = np.array([0.8e-3, -0.4e-3, 1.1e-3])
+
+    def visible(points: np.ndarray, offset: np.ndarray) -> np.ndarray:
+        # What a camera sees of a shifted body changes a little with the shift: a slice of
+        # points whose depth (z) is behind the shifted body's silhouette goes missing.
+        moved = points + offset
+        return moved[moved[:, 0] < 8e-3 + 0.3 * offset[0]]
+
+    seen = visible(surface, shift)
+    estimate = estimate_tool_offset(seen, lambda offset: visible(surface, offset))
+    assert estimate.found and estimate.n_points == len(seen)
+    np.testing.assert_allclose(estimate.offset, shift, atol=1e-5)
+    one_round = estimate_tool_offset(seen, lambda offset: visible(surface, offset), iterations=1).offset
+    assert np.abs(one_round - shift).max() > np.abs(estimate.offset - shift).max()  # the refinement helps
+    too_few = estimate_tool_offset(seen[: MIN_SHUNT_POINTS - 1], lambda offset: visible(surface, offset))
+    assert not too_few.found and not too_few.offset.any()
+    hidden = estimate_tool_offset(seen, lambda offset: surface[:10])  # the model's render shows nothing
+    assert not hidden.found and not hidden.offset.any()
+
+
+@pytest.fixture(scope="module")
+def env():
+    env = gym.make("AVSI/ShuntInsertion-v0", **ORACLE)
+    yield env
+    env.close()
+
+
+def test_the_camera_measures_psm2s_calibration_error_to_a_twentieth_of_a_millimetre(env):
+    base = env.unwrapped
+    with pytest.raises(RuntimeError, match="reset"):
+        gym.make("AVSI/ShuntInsertion-v0", **ORACLE).unwrapped.measure_tool_offset()
+    errors, sizes = [], []
+    for seed in range(3):
+        env.reset(seed=seed)
+        estimate = base.measure_tool_offset()
+        truth = base.sim.arms["psm2"].calibration_offset  # p_actual - p_believed
+        assert estimate.found and estimate.n_points > 10 * MIN_SHUNT_POINTS
+        errors.append(estimate.offset - truth), sizes.append(truth)
+    assert np.abs(errors).max() < 0.05e-3
+    assert np.abs(sizes).max() > 0.5e-3  # errors worth measuring: about 0.6 mm per axis
+    # Seeded: the same reset gives the same measurement, bit for bit.
+    env.reset(seed=1)
+    again = base.measure_tool_offset().offset
+    np.testing.assert_array_equal(again, errors[1] + sizes[1])
+
+
+def test_without_noise_the_arm_is_where_it_believes_and_the_measurement_is_zero():
+    env = gym.make("AVSI/ShuntInsertion-v0", perception="oracle", noise=False)
+    env.reset(seed=0)
+    estimate = env.unwrapped.measure_tool_offset()
+    env.close()
+    assert estimate.found
+    np.testing.assert_allclose(estimate.offset, 0.0, atol=1e-9)
+
+
+def test_measuring_leaves_the_episode_as_it_was(env):
+    """The measurement renders a copy of the state and draws after every draw of the reset:
+    the scripted episode that follows is the same, bit for bit."""
+    def rollout(measure: bool) -> list[np.ndarray]:
+        obs, _ = env.reset(seed=4)
+        if measure:
+            env.unwrapped.measure_tool_offset()
+        policy = ScriptedPolicy.for_env(env)
+        observations = [obs]
+        for k in range(60):
+            action, _ = policy.predict(obs, episode_start=[k == 0])
+            obs, *_ = env.step(action)
+            observations.append(obs)
+        return observations
+
+    for a, b in zip(rollout(False), rollout(True)):
+        np.testing.assert_array_equal(a, b)
