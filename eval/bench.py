@@ -160,8 +160,9 @@ def run_perception(model: str, frames: int, seed: int) -> dict[str, Any]:
     torch.set_num_threads(1)
     pipeline = RimPerception(load_segmenter(model), rim_thickness=PAINTED_RIM_THICKNESS)
     env = make_env(Cell("dilation_screw", 0.0, 14.0), perception="oracle")
-    timings: dict[str, list[float]] = {"render": [], "segmentation": [], "deprojection": [], "ransac": [], "total": []}
-    found = 0
+    timings: dict[str, list[float]] = {"render": [], "segmentation": [], "deprojection": [], "ransac": [], "total": [],
+                                       "tool_offset": []}  # fmt: skip
+    found, tool_errors = 0, []
     try:
         for i in range(frames + 1):  # frame 0 warms up the renderer and the network
             env.reset(seed=seed + i)
@@ -170,8 +171,13 @@ def run_perception(model: str, frames: int, seed: int) -> dict[str, Any]:
             frame = base.perception_frame()
             render_s = time.perf_counter() - start
             result = pipeline.run(frame, base.sim.holder_points(), np.random.default_rng(i))
+            start = time.perf_counter()
+            tool = base.measure_tool_offset(np.random.default_rng(i))
+            timings["tool_offset"].append(time.perf_counter() - start)
             if i == 0:
+                timings["tool_offset"].clear()
                 continue
+            tool_errors.append(float(np.abs(tool.offset - base.sim.arms["psm2"].calibration_offset).max()))
             found += result.estimate.found
             timings["render"].append(render_s)
             for key in ("segmentation", "deprojection", "ransac", "total"):
@@ -190,7 +196,9 @@ def run_perception(model: str, frames: int, seed: int) -> dict[str, Any]:
         "aim_total_ms": PERCEPTION_AIM_MS,
         "meets_aim": 1e3 * statistics.median(timings["total"]) <= PERCEPTION_AIM_MS,
         "rim_found": found,
-        "note": "render is the simulator's capture, not part of the pipeline's total",
+        "tool_offset_max_error_mm": 1e3 * max(tool_errors),
+        "note": "render is the simulator's capture, not part of the pipeline's total; tool_offset is "
+                "AVSIEnv.measure_tool_offset (PSM2's calibration error, render-and-compare), not part of it either",
         "machine": machine_info(),
     }
 
@@ -201,6 +209,8 @@ def format_perception(report: dict[str, Any]) -> str:
         rows.append(f"  {key:<13} median {ms:7.1f} ms   p90 {report['p90_ms'][key]:7.1f} ms")
     verdict = "met" if report["meets_aim"] else "NOT met"
     rows.append(f"aim: total <= {report['aim_total_ms']:g} ms: {verdict}; rim found in {report['rim_found']}/{report['frames']}")
+    rows.append(f"tool offset (PSM2's calibration error, once per episode; not in the total): "
+                f"largest error {report['tool_offset_max_error_mm']:.3f} mm over the {report['frames']} frames")
     return "\n".join(rows)
 
 
