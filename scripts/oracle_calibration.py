@@ -1,0 +1,73 @@
+"""What knowing an arm's calibration error exactly would be worth, on a Table I cell.
+
+    MUJOCO_GL=egl python scripts/oracle_calibration.py --variant zero_psm2 \\
+        --cell dilation_screw/0deg/14mm --trials 100 --seed 7 >> oracle.jsonl
+
+Runs the first ``--trials`` trial seeds of ``--seed`` of one cell (as ``avsi-eval table1 --seed``;
+seed 7 is no Table I seed) with the U-Net perception, on ``--workers`` processes, with the chosen
+arms' calibration errors (``p_actual - p_believed``) drawn as always and then set to 0, so every
+other draw of the episode is the same as without. Prints one JSON line: successes, D, S and the
+failed trials' indices.
+
+| variant | arms calibrated exactly | controller |
+|---|---|---|
+| ``scripted`` | none | the scripted controller |
+| ``zero_psm2`` | PSM2 (the shunt arm) | the scripted controller |
+| ``zero_psm1`` | PSM1 (the rim arm) | the scripted controller |
+| ``slack_zero_psm2`` | PSM2 | ``demo:slack_for_wide_screw`` (the shipped model's rule) |
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+from dev_trials import parse_variant_args, run_variant_trials
+
+VARIANTS: dict[str, tuple[str, ...]] = {"zero_psm2": ("psm2",), "zero_psm1": ("psm1",), "slack_zero_psm2": ("psm2",)}
+"""The variants of the module docstring's table -> the arms whose calibration error is set to 0."""
+
+
+def run_one(variant: str, cell_key: str, seed: int) -> dict:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from eval.trial import Cell, make_env, run_episode
+    from policies.loading import load_policy
+    from policies.scripted import experiment_config
+
+    experiment, angle, od = cell_key.split("/")
+    cell = Cell(experiment, float(angle.removesuffix("deg")), float(od.removesuffix("mm")))
+    env = make_env(cell, "unet")
+    exact = VARIANTS.get(variant, ())
+    draw = env.unwrapped._sample_errors
+
+    def with_exact_arms(rng: np.random.Generator) -> dict:
+        errors = draw(rng)
+        errors["calibration_offsets"] = tuple(
+            np.zeros(3) if arm in exact else offset for arm, offset in zip(("psm1", "psm2"), errors["calibration_offsets"])
+        )
+        return errors
+
+    env.unwrapped._sample_errors = with_exact_arms
+    policy = load_policy("demo:slack_for_wide_screw" if variant.startswith("slack") else "scripted", env,
+                         experiment_config(experiment))  # fmt: skip
+    try:
+        info, _ = run_episode(env, policy, seed)
+    finally:
+        env.close()
+    return {"ok": bool(info["is_success"]), "mode": info["failure_mode"]}
+
+
+def main() -> None:
+    args, seeds = parse_variant_args(__doc__.split("\n")[0], VARIANTS)
+    results, wall = run_variant_trials(run_one, args, seeds)
+    print(json.dumps({
+        "variant": args.variant, "cell": args.cell, "seed": args.seed, "trials": args.trials,
+        "successes": sum(r["ok"] for r in results), "D": sum(r["mode"] == "D" for r in results),
+        "S": sum(r["mode"] == "S" for r in results),
+        "failed_trials": [i for i, r in enumerate(results) if not r["ok"]], "wall_s": round(wall),
+    }))  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
