@@ -12,7 +12,8 @@ the rule pushed, the entries where the model's output exceeds its deadband, the 
 output where the rule is 0, and the steps where the two differ by more than 0.1 on some
 dimension, with the first few such steps (the scripted PSM1 x command, PSM1's grip load, rule,
 model). Ends with a JSON line: per deadband of ``--deadbands``, the trials in which the model
-crosses it where the rule is 0, and the entries where the rule pushes and the model is over it.
+crosses it where the rule is 0 (in all and per residual dimension), and the entries where the rule
+pushes and the model is over it.
 """
 
 from __future__ import annotations
@@ -58,6 +59,7 @@ def main() -> None:
     residual = meta.get("residual", meta)  # as policies.loading reads it
     load_index = OBS_DIM + 2 * ARM_ACTION_DIM
     crossed = dict.fromkeys(deadbands, 0)  # trials in which the model crosses each deadband where the rule is 0
+    crossed_by_dim: dict[float, np.ndarray] = {}  # the same, per residual dimension
     kept = dict.fromkeys(deadbands, 0)  # entries where the rule pushes and the model is over each deadband
     pushed = 0
     for i in range(args.trials):
@@ -67,7 +69,8 @@ def main() -> None:
         env = ResidualWrapper(base, alpha=residual["alpha"], scripted_config=experiment_config(cell.experiment),
                               compact_action=True, accumulate=residual["accumulate"],
                               observe_forces=residual["observe_forces"],
-                              observe_plan=residual.get("observe_plan", False))  # fmt: skip
+                              observe_plan=residual.get("observe_plan", False),
+                              observe_tool_offset=residual.get("observe_tool_offset", False))  # fmt: skip
         rule = make_demonstration(args.rule, env.residual_config())
         obs, _ = env.reset(seed=trial_seed(args.seed, cell, i))
         context, demos, clones = [], [], []
@@ -86,8 +89,10 @@ def main() -> None:
         quiet = demos == 0  # entries (step, action dimension) where the rule adds nothing
         stray = float(np.abs(clones[quiet]).max()) if quiet.any() else 0.0
         pushed += int((~quiet).sum())
+        stray_by_dim = np.where(quiet, np.abs(clones), 0.0).max(axis=0)
         for d in deadbands:
             crossed[d] += int(stray >= d)
+            crossed_by_dim[d] = crossed_by_dim.get(d, 0) + (stray_by_dim >= d).astype(int)
             kept[d] += int((np.abs(clones[~quiet]) >= d).sum())
         differ = np.flatnonzero(np.abs(demos - clones).max(axis=1) > 0.1)
         print(f"trial {i}: {len(demos)} insertion steps, rule pushed {int((~quiet).sum())} entries, model over the "
@@ -98,6 +103,8 @@ def main() -> None:
                   f"rule {np.round(demos[k], 2).tolist()}, model {np.round(clones[k], 3).tolist()}")  # fmt: skip
     summary = {"model": str(args.model), "rule": args.rule, "cell": args.cell, "seed": args.seed, "trials": args.trials,
                "trials_crossing_deadband": {f"{d:g}": n for d, n in crossed.items()},
+               "trials_crossing_deadband_by_dimension": {f"{d:g}": n.tolist() for d, n in crossed_by_dim.items()},
+               "dimensions": residual["action_dims"],
                "rule_push_entries": pushed, "push_entries_over_deadband": {f"{d:g}": n for d, n in kept.items()}}  # fmt: skip
     print(json.dumps(summary))
 
