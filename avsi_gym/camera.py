@@ -59,16 +59,23 @@ def _label_table(model: mujoco.MjModel) -> np.ndarray:
     return labels
 
 
-def render_frames(renderer: mujoco.Renderer, model: mujoco.MjModel, data: mujoco.MjData, camera: str) -> CameraFrames:
-    """One RGB, depth and segmentation capture of ``camera``."""
-    renderer.update_scene(data, camera=camera)
-    rgb = renderer.render().copy()
+def depth_and_segmentation(renderer: mujoco.Renderer) -> tuple[np.ndarray, np.ndarray]:
+    """Depth (float32, metres along the optical axis) and segmentation ((H, W, 2): object id,
+    object type) passes of the scene last given to ``renderer.update_scene``."""
     renderer.enable_depth_rendering()
     depth = renderer.render().astype(np.float32)
     renderer.disable_depth_rendering()
     renderer.enable_segmentation_rendering()
     seg = renderer.render()
     renderer.disable_segmentation_rendering()
+    return depth, seg
+
+
+def render_frames(renderer: mujoco.Renderer, model: mujoco.MjModel, data: mujoco.MjData, camera: str) -> CameraFrames:
+    """One RGB, depth and segmentation capture of ``camera``."""
+    renderer.update_scene(data, camera=camera)
+    rgb = renderer.render().copy()
+    depth, seg = depth_and_segmentation(renderer)
     obj_id, obj_type = seg[..., 0], seg[..., 1]
     labels = np.zeros(obj_id.shape, dtype=np.uint8)
     is_geom = (obj_type == int(mujoco.mjtObj.mjOBJ_GEOM)) & (obj_id >= 0)

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from avsi_gym.camera import camera_extrinsics, camera_intrinsics
+from avsi_gym.camera import camera_extrinsics, camera_intrinsics, depth_and_segmentation
 from avsi_gym.perception.deproject import cam_to_world, deproject
 
 TOOL_CAMERA = "tool_cam"
@@ -72,12 +72,7 @@ def render_shunt(renderer: mujoco.Renderer, model: mujoco.MjModel, data: mujoco.
     The vessel (a flex) is left out: it is far from the shunt at PSM2's start, and building
     its thousands of triangles for the scene would take most of the time."""
     renderer.update_scene(data, camera=camera, scene_option=_WITHOUT_FLEXES)
-    renderer.enable_depth_rendering()
-    depth = renderer.render().astype(np.float32)
-    renderer.disable_depth_rendering()
-    renderer.enable_segmentation_rendering()
-    seg = renderer.render()
-    renderer.disable_segmentation_rendering()
+    depth, seg = depth_and_segmentation(renderer)
     shunt = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & (seg[..., 0] == model.geom(SHUNT_GEOM).id)
     h, w = depth.shape
     return ShuntView(depth, shunt, camera_intrinsics(model, camera, w, h), camera_extrinsics(data, camera))
