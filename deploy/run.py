@@ -42,7 +42,7 @@ def terminal_confirm(text: str) -> bool:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="avsi-dvrk run", description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", type=Path, required=True, help="dvrk.yaml (see avsi_gym/dvrk/dvrk.example.yaml)")
-    parser.add_argument("--policy", default="scripted", help="scripted, residual, residual_v2, residual_v1 or residual_v0 (the shipped models), demo:NAME (a hand-written residual) or a model .zip")
+    parser.add_argument("--policy", default="scripted", help="scripted, residual_v3, residual_v2, residual_v1 or residual_v0 (shipped models; residual, the newest, observes a tool offset only the simulator measures), demo:NAME (a hand-written residual) or a model .zip")
     parser.add_argument("--experiment", choices=EXPERIMENTS, default="dilation_screw", help="the scripted controller's ablation (Table I)")
     parser.add_argument("--dry-run", action="store_true", help="compute and log everything, send nothing")
     parser.add_argument("--confirm-each", action="store_true", help="ask on the terminal before every motion")

@@ -52,17 +52,20 @@ from policies.residual import (
 from policies.scripted import ScriptedConfig, ScriptedPolicy, episode_starts
 
 SHIPPED_MODELS: dict[str, Path] = {
-    "residual": Path(__file__).with_name("weights") / "residual_screw_sac.zip",
+    "residual": Path(__file__).with_name("weights") / "residual_tool_sac.zip",
+    "residual_v3": Path(__file__).with_name("weights") / "residual_screw_sac.zip",
     "residual_v2": Path(__file__).with_name("weights") / "residual_wide_sac.zip",
     "residual_v1": Path(__file__).with_name("weights") / "residual_slack_sac.zip",
     "residual_v0": Path(__file__).with_name("weights") / "residual_insertion_sac.zip",
 }
-"""Names of the models shipped with the package -> their files: ``residual``, SAC's actor
-cloned from ``policies.demonstrations``' slack rule for a wide shunt's screw (``slack_for_wide_screw``,
-PSM1's path, the controller's plan observed; README "Residual RL"); ``residual_v2``, the previous
-release's, cloned from the rule for wide shunts without the plan (``slack_for_wide_shunts``, a
-deadband of 0.1); ``residual_v1``, cloned from the ungated rule (``slack_while_straightening``);
-``residual_v0``, the first release's SAC residual on PSM2."""
+"""Names of the models shipped with the package -> their files: ``residual``, SAC's actor cloned
+from ``policies.demonstrations``' rule ``slack_and_tool_offset`` (the slack for a wide shunt's screw
+on PSM1's path, and PSM2's path moved by minus its calibration error as the simulator's camera
+measures it, ``observe_tool_offset``; README "Residual RL"); it needs the simulator, so on a dVRK
+use ``residual_v3``, the previous release's, cloned from ``slack_for_wide_screw`` (PSM1's path, the
+controller's plan observed); ``residual_v2``, cloned from the rule for wide shunts without the plan
+(``slack_for_wide_shunts``, a deadband of 0.1); ``residual_v1``, cloned from the ungated rule
+(``slack_while_straightening``); ``residual_v0``, the first release's SAC residual on PSM2."""
 DEMO_PREFIX = "demo:"
 """``demo:NAME`` is the hand-written residual NAME of ``policies.demonstrations`` (e.g.
 ``demo:slack_while_straightening``), run like a trained model."""
@@ -331,7 +334,7 @@ def _tool_tracker(env: gym.Env, source: Path):
         raise PolicyLoadError(
             f"{source}: the model observes PSM2's tool offset as a camera measures it, and "
             f"{type(env.unwrapped).__name__} cannot measure it (it has no measure_tool_offset(); "
-            "avsi-dvrk run has no shunt tracker yet)"
+            "avsi-dvrk run has no shunt tracker yet; on a dVRK, --policy residual_v3 needs none)"
         )
     return measure
 

@@ -727,11 +727,15 @@ def test_the_shipped_residuals_load_with_their_training_metadata(name):
     env = gym.make("AVSI/ShuntInsertion-v0", **ORACLE)
     policy = load_policy(name, env)
     assert SHIPPED_MODELS[name].is_file() and policy.task == "insertion"
-    if name in ("residual", "residual_v2", "residual_v1"):  # PSM1's pull axis, on its path, seeing the grip forces
+    if name == "residual":  # PSM1's pull axis and PSM2's translation, on their paths, seeing PSM2's tool offset
+        np.testing.assert_array_equal(policy.alpha, np.float32([0.15] + [0.0] * 6 + [0.15] * 3 + [0.0] * 4))
+        assert policy.path is not None and policy.read_forces is not None and policy.plan is not None
+        assert policy.measure_tool_offset is not None and policy.deadband == 0.5
+    elif name in ("residual_v3", "residual_v2", "residual_v1"):  # PSM1's pull axis, on its path, seeing the grip forces
         np.testing.assert_array_equal(policy.alpha, np.float32([0.15] + [0.0] * 13))
-        assert policy.path is not None and policy.read_forces is not None
-        assert policy.deadband == {"residual": 0.5, "residual_v2": 0.1, "residual_v1": 0.0}[name]
-        assert (policy.plan is not None) == (name == "residual")  # it sees whether the screw will come
+        assert policy.path is not None and policy.read_forces is not None and policy.measure_tool_offset is None
+        assert policy.deadband == {"residual_v3": 0.5, "residual_v2": 0.1, "residual_v1": 0.0}[name]
+        assert (policy.plan is not None) == (name == "residual_v3")  # it sees whether the screw will come
     else:
         np.testing.assert_array_equal(policy.alpha, np.float32(INSERTION_ALPHA))
     obs, _ = env.reset(seed=SEED)
