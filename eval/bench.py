@@ -173,10 +173,10 @@ def run_perception(model: str, frames: int, seed: int) -> dict[str, Any]:
             result = pipeline.run(frame, base.sim.holder_points(), np.random.default_rng(i))
             start = time.perf_counter()
             tool = base.measure_tool_offset(np.random.default_rng(i))
-            timings["tool_offset"].append(time.perf_counter() - start)
+            tool_s = time.perf_counter() - start
             if i == 0:
-                timings["tool_offset"].clear()
                 continue
+            timings["tool_offset"].append(tool_s)
             tool_errors.append(float(np.abs(tool.offset - base.sim.arms["psm2"].calibration_offset).max()))
             found += result.estimate.found
             timings["render"].append(render_s)
