@@ -17,7 +17,8 @@ defaults apply: the insertion task and its default alpha, with a warning.
 A model trained on a stage drives only that stage: a residual learned on
 ``Insertion-v0`` adds nothing while a full trial is still dilating (the scripted
 dilation runs alone), one learned on ``Dilation-v0`` drives PSM1 in the dilation
-stage only.
+stage only. One whose metadata has ``act_in`` (``ResidualWrapper``'s option: Table I
+experiments) adds nothing in any other experiment: there the scripted controller runs alone.
 """
 
 from __future__ import annotations
@@ -40,7 +41,9 @@ from policies.residual import (
     N_TOOL_OFFSET,
     PLAN_FIELDS,
     PathOffsets,
+    acts_in,
     apply_deadband,
+    check_act_in,
     check_deadband,
     compose,
     default_alpha,
@@ -228,6 +231,8 @@ class ResidualModelPolicy:
         self.path = PathOffsets.for_env(env, n_model // ARM_ACTION_DIM) if accumulate else None
         try:
             self.deadband = check_deadband(residual.get("deadband", 0.0))
+            # Outside the experiments of its act_in (the table's ablations, say) the controller runs alone.
+            self.acting = acts_in(check_act_in(residual.get("act_in")), base_config)
         except (TypeError, ValueError) as exc:
             raise PolicyLoadError(f"{self.source}: {exc}") from None
 
@@ -252,8 +257,8 @@ class ResidualModelPolicy:
         residual, _ = self.model.predict(res_obs, deterministic=deterministic)
         residual = apply_deadband(np.clip(residual, -1.0, 1.0), self.deadband)
         residual = expand_residual(residual, self.action_dims, self.alpha.size)
-        active = np.array([ObsView(o).stage_name in TASK_STAGES[self.task] for o in batch])
-        # Outside its stages the model adds nothing, and an accumulated path offset stays put.
+        active = np.array([self.acting and ObsView(o).stage_name in TASK_STAGES[self.task] for o in batch])
+        # Outside its stages (or its act_in) the model adds nothing, and an accumulated path offset stays put.
         residual = np.where(active[:, None], residual, 0.0)
         total = base.copy()
         if self.path is not None:

@@ -30,7 +30,7 @@ from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT, observation_bounds
 from avsi_gym.envs.reward import RewardWeights, ShapedReward
 from avsi_gym.motion import ARM_ACTION_DIM
 from avsi_gym.scene.spec import MM
-from policies.scripted import ScriptedConfig, ScriptedPolicy, experiment_config, experiment_of
+from policies.scripted import EXPERIMENTS, ScriptedConfig, ScriptedPolicy, experiment_config, experiment_of
 
 ARM_ALPHA: tuple[float, ...] = (0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 0.0)
 """Default ``alpha`` of one arm: translation and rotation may change by 20% of the
@@ -374,6 +374,11 @@ class ResidualWrapper(gym.Wrapper):
     seeded reset), so a seed gives the same experiment with and without a residual;
     `info["experiment"]` names it.
 
+    With `act_in=("dilation_screw",)` the residual acts only in the experiments named
+    (`policies.scripted.EXPERIMENTS`); in any other the scripted controller runs alone,
+    its residual counted as 0 (`info["residual_action"]` is 0), so an ablation measures
+    the controller without that part, as Table I means it. None (default): every experiment.
+
     ## Episode end
     The base env's: terminated when it judges the trial, truncated at its time
     limit or when the physics diverges. Success stays the paper's.
@@ -408,12 +413,14 @@ class ResidualWrapper(gym.Wrapper):
     | `ablation_fraction` | 0.0    | share of episodes that are one of Table I's ablations (above) |
     | `accumulate`      | False    | translation residuals add up into a path offset (above) |
     | `deadband`        | 0.0      | residual entries below this magnitude count as 0 (above) |
+    | `act_in`          | None     | the Table I experiments in which the residual acts (above); None: all |
 
     ## Version history
     * v0: initial release (relative, centimetre observation; slip penalty; PSM1 scripted in insertion).
       `observe_forces`, `compact_action`, `ablation_fraction` and `accumulate` added later, off
       by default (the default observation, action and episodes are unchanged). `deadband`
-      added later, 0 by default (no change); then `observe_plan`, then `observe_tool_offset`, off by default.
+      added later, 0 by default (no change); then `observe_plan`, then `observe_tool_offset`, off by default;
+      then `act_in`, None by default (acts in every experiment, as before).
     """
 
     def __init__(
@@ -430,9 +437,11 @@ class ResidualWrapper(gym.Wrapper):
         deadband: float = 0.0,
         observe_plan: bool = False,
         observe_tool_offset: bool = False,
+        act_in: Sequence[str] | None = None,
     ) -> None:
         super().__init__(env)
         self.deadband = check_deadband(deadband)
+        self.act_in = check_act_in(act_in)
         if reward not in REWARD_MODES:
             raise ValueError(f"reward must be one of {REWARD_MODES}, got {reward!r}")
         base = env.unwrapped
@@ -462,6 +471,7 @@ class ResidualWrapper(gym.Wrapper):
         self._tool_offset = np.zeros(N_TOOL_OFFSET) if self.observe_tool_offset else None  # reset() measures it
         self._base_action = np.zeros(self.n_action, dtype=np.float32)
         self._plan = plan_features(self.scripted_config) if self.observe_plan else None  # reset() sets each episode's
+        self._acting = acts_in(self.act_in, self.scripted_config)  # reset() sets each episode's
 
     def _observe(self, obs: np.ndarray, starting: bool) -> np.ndarray:
         """Ask the controller for this observation's action (once: it is stateful)."""
@@ -496,6 +506,7 @@ class ResidualWrapper(gym.Wrapper):
             self._set_ablation(self._draw_experiment(seed))
         obs, info = self.env.reset(seed=seed, options=options)
         self.scripted.reset()
+        self._acting = acts_in(self.act_in, self.scripted.config)
         if self.observe_plan:  # the plan is the episode's: it changes only with an ablation draw
             self._plan = plan_features(self.scripted.config)
         if self.observe_tool_offset:  # after every draw of the reset, so the episode is the one without it
@@ -513,6 +524,8 @@ class ResidualWrapper(gym.Wrapper):
             raise ValueError(f"residual action contains NaN or infinite values at {np.flatnonzero(~np.isfinite(res)).tolist()}")
         base = self._base_action
         res = apply_deadband(np.clip(res, -1.0, 1.0), self.deadband)
+        if not self._acting:  # an experiment outside act_in: the scripted controller alone
+            res = np.zeros_like(res)
         full = expand_residual(res, self.action_dims, self.n_action)
         total = self.path.compose(base, full, self.alpha)[0] if self.path is not None else compose(base, full, self.alpha)
         obs, sparse, terminated, truncated, info = self.env.step(total)
@@ -543,7 +556,26 @@ class ResidualWrapper(gym.Wrapper):
             "deadband": self.deadband,
             "observe_plan": self.observe_plan,
             "observe_tool_offset": self.observe_tool_offset,
+            "act_in": None if self.act_in is None else list(self.act_in),
         }
+
+
+def check_act_in(act_in: Sequence[str] | None) -> tuple[str, ...] | None:
+    """``act_in`` as a tuple of Table I experiment names (None stays None: every experiment)."""
+    if act_in is None:
+        return None
+    if isinstance(act_in, str):
+        act_in = (act_in,)
+    names = tuple(act_in)
+    unknown = [name for name in names if name not in EXPERIMENTS]
+    if unknown or not names:
+        raise ValueError(f"act_in must name Table I experiments ({', '.join(EXPERIMENTS)}), got {list(names)!r}")
+    return names
+
+
+def acts_in(act_in: tuple[str, ...] | None, config: ScriptedConfig) -> bool:
+    """Whether a residual with ``act_in`` acts in the experiment that ``config`` runs."""
+    return act_in is None or experiment_of(config) in act_in
 
 
 def _ablation_fraction(fraction: float, base: gym.Env) -> float:
@@ -570,6 +602,7 @@ def make_residual_env(
     deadband: float = 0.0,
     observe_plan: bool = False,
     observe_tool_offset: bool = False,
+    act_in: Sequence[str] | None = None,
     **env_kwargs: Any,
 ) -> ResidualWrapper:
     """Entry point of the registered residual ids: ``gym.make(base_id, **env_kwargs)`` wrapped.
@@ -583,7 +616,7 @@ def make_residual_env(
     env = gym.make(base_id, disable_env_checker=True, **env_kwargs)
     return ResidualWrapper(
         env, alpha, scripted_config, reward, reward_weights, observe_forces, compact_action, ablation_fraction, accumulate,
-        deadband, observe_plan, observe_tool_offset,
+        deadband, observe_plan, observe_tool_offset, act_in,
     )
 
 
@@ -631,7 +664,9 @@ __all__ = [
     "RESIDUAL_BASES",
     "ResidualWrapper",
     "active_dims",
+    "acts_in",
     "apply_deadband",
+    "check_act_in",
     "check_deadband",
     "compose",
     "expand_residual",

@@ -673,6 +673,41 @@ def test_a_deadband_makes_small_residuals_exactly_the_baseline_and_travels_with_
         load_policy(path, env)
 
 
+def test_act_in_leaves_other_experiments_to_the_scripted_controller(tmp_path, baseline):
+    """With act_in, a residual acts only in the Table I experiments named: in the wrapper and in a
+    loaded model (its metadata carries act_in), a full push in any other experiment is exactly the
+    scripted episode; in a named one it moves the arm. Unknown names are refused."""
+    push = lambda obs: np.ones(7, np.float32)  # noqa: E731
+    only = experiment_config("dilation_only")  # the dilation stage is the same with the screw or without
+    gated = gym.make("AVSI/DilationResidual-v0", scripted_config=only, act_in=["dilation_screw"], **ORACLE)
+    episode = residual_episode(gated, SEED, push)
+    assert_same_episode(baseline, episode)
+    assert not any(info["residual_action"].any() for info in episode[1])
+    acting = gym.make("AVSI/DilationResidual-v0", scripted_config=only, act_in=["dilation_only"], **ORACLE)
+    assert residual_episode(acting, SEED, push)[1][-1]["total_action"].tolist() != baseline[2][-1].tolist()
+    hp = train_residual.load_hyperparams("sac", "AVSI/DilationResidual-v0")
+    hp.algo_kwargs.update(buffer_size=100, policy_kwargs="dict(net_arch=[16])")
+    model = train_residual.create_model("sac", gated, hp, seed=0)
+    with torch.no_grad():
+        model.actor.mu.bias.fill_(1.0)
+    path = tmp_path / "gated.zip"
+    model.save(path)
+    meta = {"algo": "sac", "residual": gated.get_wrapper_attr("residual_config")()}
+    assert meta["residual"]["act_in"] == ["dilation_screw"]
+    path.with_suffix(".json").write_text(json.dumps(meta))
+    env = gym.make("AVSI/Dilation-v0", **ORACLE)
+    scripted = run_episode(env, make_policy("scripted", env, "dilation_only"), seed=SEED)
+    assert run_episode(env, make_policy(str(path), env, "dilation_only"), seed=SEED) == scripted
+    assert run_episode(env, make_policy(str(path), env, "dilation_screw"), seed=SEED) != scripted
+    with pytest.raises(ValueError, match="act_in must name Table I experiments"):
+        gym.make("AVSI/DilationResidual-v0", act_in=["dilation"], **ORACLE)
+    path.with_suffix(".json").write_text(json.dumps({**meta, "residual": {**meta["residual"], "act_in": []}}))
+    with pytest.raises(PolicyLoadError, match=r"gated\.zip.*act_in"):
+        load_policy(path, env)
+    for e in (gated, acting, env):
+        e.close()
+
+
 def test_bad_model_files_give_clear_errors(tmp_path, zero_model):
     env = gym.make("AVSI/Dilation-v0", **ORACLE)
     with pytest.raises(FileNotFoundError, match="missing.zip"):
@@ -731,6 +766,9 @@ def test_the_shipped_residuals_load_with_their_training_metadata(name):
         np.testing.assert_array_equal(policy.alpha, np.float32([0.15] + [0.0] * 6 + [0.15] * 3 + [0.0] * 4))
         assert policy.path is not None and policy.read_forces is not None and policy.plan is not None
         assert policy.measure_tool_offset is not None and policy.deadband == 0.5
+        # It acts in the dilation + screw experiment only; the ablations are the scripted controller's.
+        assert policy.acting and not load_policy(name, env, experiment_config("no_dilation")).acting
+        assert not load_policy(name, env, experiment_config("dilation_only")).acting
     elif name in ("residual_v3", "residual_v2", "residual_v1"):  # PSM1's pull axis, on its path, seeing the grip forces
         np.testing.assert_array_equal(policy.alpha, np.float32([0.15] + [0.0] * 13))
         assert policy.path is not None and policy.read_forces is not None and policy.measure_tool_offset is None
