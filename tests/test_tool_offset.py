@@ -90,3 +90,22 @@ def test_measuring_leaves_the_episode_as_it_was(env):
 
     for a, b in zip(rollout(False), rollout(True)):
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_tool_tracker_error_spreads_the_measurement_by_its_size_and_is_refused_when_bad():
+    """With tool_tracker_error_mm the measurement errs by about that much per axis, from the
+    env's seeded generator; without it (the default) the measurement is the simulator's."""
+    noisy = gym.make("AVSI/ShuntInsertion-v0", tool_tracker_error_mm=0.5, **ORACLE)
+    base = noisy.unwrapped
+    errors = []
+    for seed in range(6):
+        noisy.reset(seed=seed)
+        errors.append(base.measure_tool_offset().offset - base.sim.arms["psm2"].calibration_offset)
+    noisy.reset(seed=5)
+    np.testing.assert_array_equal(base.measure_tool_offset().offset - base.sim.arms["psm2"].calibration_offset, errors[-1])
+    rms = float(np.sqrt(np.mean(np.square(errors))))
+    assert 0.25e-3 < rms < 0.8e-3, rms  # 18 draws of sigma 0.5 mm, the tracker's own error 0.02 mm at most
+    noisy.close()
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="tool_tracker_error_mm"):
+            gym.make("AVSI/ShuntInsertion-v0", tool_tracker_error_mm=bad, **ORACLE)

@@ -7,6 +7,7 @@ episode starts and when it ends; see their modules for the full docstrings.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import asdict, replace
 from typing import Any
 
@@ -81,6 +82,7 @@ class AVSIEnv(gym.Env):
         time_limit_s: float | None = None,
         dilate: bool = True,
         scene: SceneSpec | None = None,
+        tool_tracker_error_mm: float = 0.0,
     ) -> None:
         if perception not in PERCEPTION_MODES:
             raise ValueError(f"perception must be one of {PERCEPTION_MODES}, got {perception!r}")
@@ -94,7 +96,9 @@ class AVSIEnv(gym.Env):
             vessel_angle=float(vessel_angle_deg) * DEG,
             camera=camera,
         )  # validates the ranges
-        self.noise = NoiseSpec() if noise else NoiseSpec().disabled()
+        if not (math.isfinite(tool_tracker_error_mm) and tool_tracker_error_mm >= 0.0):
+            raise ValueError(f"tool_tracker_error_mm must be a finite number >= 0, got {tool_tracker_error_mm!r}")
+        self.noise = replace(NoiseSpec(), tool_tracker_sigma=float(tool_tracker_error_mm) * MM, enabled=bool(noise))
         self.perception_mode = perception
         self._pipeline = None if perception == "oracle" else _rim_pipeline(perception)
         self.perception_info: dict[str, Any] = {}
@@ -211,7 +215,9 @@ class AVSIEnv(gym.Env):
         call it while PSM2 holds the shunt there, as after ``reset``) with the depth noise of
         the rim frames, drawn from ``rng`` (default: the env's generator), and compares the
         shunt's points with those of the shunt rendered where PSM2 reports it
-        (:func:`avsi_gym.perception.tool.estimate_tool_offset`). Nothing in the physics changes.
+        (:func:`avsi_gym.perception.tool.estimate_tool_offset`). With ``tool_tracker_error_mm``
+        (and noise on) a real tracker's error is added to it, per axis, from ``rng`` too.
+        Nothing in the physics changes.
         """
         if self.sim is None:
             raise RuntimeError("call reset() before measure_tool_offset()")
@@ -229,7 +235,11 @@ class AVSIEnv(gym.Env):
             # The model's render loses the pixels the camera loses at edges, so the clouds compare like with like.
             return view.cloud(np.where(depth_edges(view.depth), 0.0, view.depth) if self.noise.enabled else None)
 
-        return estimate_tool_offset(seen.cloud(depth), expected_at)
+        estimate = estimate_tool_offset(seen.cloud(depth), expected_at)
+        sigma = self.noise.tool_tracker_sigma
+        if not (self.noise.enabled and sigma > 0.0 and estimate.found):  # no draw at 0: measurements stay as they were
+            return estimate
+        return replace(estimate, offset=estimate.offset + rng.normal(0.0, sigma, 3))
 
     def _settle(self, seconds: float) -> None:
         for _ in range(int(round(seconds / self.control_dt))):

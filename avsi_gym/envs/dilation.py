@@ -28,7 +28,7 @@ class DilationEnv(AVSIEnv):
     ## Arguments
     {_docs.CONSTRUCTOR_TABLE}
     ## Version history
-    * v0: initial release.
+    * v0: initial release. `tool_tracker_error_mm` added later, 0 by default (no change).
     """
 
     task = "dilation"

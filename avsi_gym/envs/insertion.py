@@ -33,7 +33,7 @@ class InsertionEnv(AVSIEnv):
     | `dilate`           | True       | start from the scripted dilation (False: the no-dilation ablation) |
 
     ## Version history
-    * v0: initial release.
+    * v0: initial release. `tool_tracker_error_mm` added later, 0 by default (no change).
     """
 
     task = "insertion"

@@ -215,6 +215,11 @@ class NoiseSpec:
     """Placement jitter of each fixed holder, per axis of the vessel frame. The
     holders are placed by hand (or by two other arms), so they pre-strain the
     rim a little differently every trial."""
+    tool_tracker_sigma: float = 0.0
+    """Error a real shunt tracker adds to ``AVSIEnv.measure_tool_offset``, per world axis,
+    drawn with each measurement. 0: the simulator's render-and-compare alone, whose
+    shunt pixels are exact and whose depth noise is independent per pixel, so it is
+    within about 0.02 mm (an upper bound of what a tracker on a real camera does)."""
     enabled: bool = True
 
     def disabled(self) -> "NoiseSpec":

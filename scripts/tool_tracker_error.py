@@ -1,0 +1,63 @@
+"""How much of the shipped residual's gain stays when its tool-offset measurement errs as a real tracker's would.
+
+    MUJOCO_GL=egl python scripts/tool_tracker_error.py --variant residual_err0.5mm \\
+        --cell dilation_screw/0deg/14mm --trials 100 --seed 7 >> tracker_error.jsonl
+
+The shipped ``residual`` reads PSM2's calibration error from the simulator's camera
+(``AVSIEnv.measure_tool_offset``), which is within about 0.02 mm: an upper bound of what a shunt
+tracker on a real RGBD camera gives. Here each measurement gets an error of standard deviation
+sigma per world axis (the env's ``tool_tracker_error_mm``; the calibration errors themselves are
+0.6 mm per axis). Runs the first ``--trials`` trial seeds of ``--seed`` (as ``avsi-eval table1
+--seed``; seed 7 is no Table I seed) of one cell with the U-Net perception, on ``--workers``
+processes, and prints one JSON line: successes, D, S and the failed trials' indices.
+
+| variant | policy | sigma per axis |
+|---|---|---|
+| ``scripted`` | the scripted controller | (it measures nothing) |
+| ``residual`` | the shipped ``residual`` | 0 (the simulator's measurement) |
+| ``residual_err0.25mm`` | as above | 0.25 mm |
+| ``residual_err0.5mm`` | as above | 0.5 mm |
+| ``residual_err1mm`` | as above | 1 mm |
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+from dev_trials import parse_variant_args, run_variant_trials
+
+VARIANTS: dict[str, float] = {"residual": 0.0, "residual_err0.25mm": 0.25, "residual_err0.5mm": 0.5, "residual_err1mm": 1.0}
+"""The variants of the module docstring's table -> the tracker's error, mm per axis."""
+
+
+def run_one(variant: str, cell_key: str, seed: int) -> dict:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from eval.trial import Cell, make_env, run_episode
+    from policies.loading import load_policy
+    from policies.scripted import experiment_config
+
+    experiment, angle, od = cell_key.split("/")
+    cell = Cell(experiment, float(angle.removesuffix("deg")), float(od.removesuffix("mm")))
+    env = make_env(cell, "unet", tool_tracker_error_mm=VARIANTS.get(variant, 0.0))
+    policy = load_policy("scripted" if variant == "scripted" else "residual", env, experiment_config(experiment))
+    try:
+        info, _ = run_episode(env, policy, seed)
+    finally:
+        env.close()
+    return {"ok": bool(info["is_success"]), "mode": info["failure_mode"]}
+
+
+def main() -> None:
+    args, seeds = parse_variant_args(__doc__.split("\n")[0], VARIANTS)
+    results, wall = run_variant_trials(run_one, args, seeds)
+    print(json.dumps({
+        "variant": args.variant, "cell": args.cell, "seed": args.seed, "trials": args.trials,
+        "successes": sum(r["ok"] for r in results), "D": sum(r["mode"] == "D" for r in results),
+        "S": sum(r["mode"] == "S" for r in results),
+        "failed_trials": [i for i, r in enumerate(results) if not r["ok"]], "wall_s": round(wall),
+    }))  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
