@@ -14,7 +14,8 @@ failed trials' indices.
 | ``scripted`` | none | the scripted controller |
 | ``zero_psm2`` | PSM2 (the shunt arm) | the scripted controller |
 | ``zero_psm1`` | PSM1 (the rim arm) | the scripted controller |
-| ``slack_zero_psm2`` | PSM2 | ``demo:slack_for_wide_screw`` (the shipped model's rule) |
+| ``slack_zero_psm2`` | PSM2 | ``demo:slack_for_wide_screw`` (``residual_v3``'s rule) |
+| ``residual_zero_psm1`` | PSM1 | the shipped ``residual`` (which measures PSM2's error itself) |
 """
 
 from __future__ import annotations
@@ -25,7 +26,9 @@ import os
 import numpy as np
 from dev_trials import parse_variant_args, run_variant_trials
 
-VARIANTS: dict[str, tuple[str, ...]] = {"zero_psm2": ("psm2",), "zero_psm1": ("psm1",), "slack_zero_psm2": ("psm2",)}
+VARIANTS: dict[str, tuple[str, ...]] = {
+    "zero_psm2": ("psm2",), "zero_psm1": ("psm1",), "slack_zero_psm2": ("psm2",), "residual_zero_psm1": ("psm1",),
+}
 """The variants of the module docstring's table -> the arms whose calibration error is set to 0."""
 
 
@@ -49,8 +52,8 @@ def run_one(variant: str, cell_key: str, seed: int) -> dict:
         return errors
 
     env.unwrapped._sample_errors = with_exact_arms
-    policy = load_policy("demo:slack_for_wide_screw" if variant.startswith("slack") else "scripted", env,
-                         experiment_config(experiment))  # fmt: skip
+    name = "demo:slack_for_wide_screw" if variant.startswith("slack") else "residual" if variant.startswith("residual") else "scripted"
+    policy = load_policy(name, env, experiment_config(experiment))
     try:
         info, _ = run_episode(env, policy, seed)
     finally:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import avsi_gym  # noqa: F401  (registers the envs)
-from avsi_gym.perception.tool import MIN_SHUNT_POINTS, estimate_tool_offset
+from avsi_gym.perception.tool import MIN_SHUNT_POINTS, estimate_tool_offset, shrink_toward_prior
 from policies.scripted import ScriptedPolicy
 
 ORACLE = {"perception": "oracle", "randomize": True}
@@ -109,3 +109,18 @@ def test_a_tool_tracker_error_spreads_the_measurement_by_its_size_and_is_refused
     for bad in (-0.1, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="tool_tracker_error_mm"):
             gym.make("AVSI/ShuntInsertion-v0", tool_tracker_error_mm=bad, **ORACLE)
+
+
+def test_shrinking_a_noisy_measurement_toward_the_prior_leaves_less_error_than_trusting_it():
+    rng = np.random.default_rng(0)
+    prior, error = 0.6e-3, 0.5e-3
+    truth = rng.normal(0.0, prior, (20000, 3))
+    measured = truth + rng.normal(0.0, error, truth.shape)
+    left_trusted = np.sqrt(np.mean((measured - truth) ** 2))
+    left_shrunk = np.sqrt(np.mean((shrink_toward_prior(measured, prior, error) - truth) ** 2))
+    expected = prior * error / np.hypot(prior, error)  # the posterior's standard deviation
+    assert abs(left_trusted - error) < 0.02 * error
+    assert abs(left_shrunk - expected) < 0.02 * expected and left_shrunk < 0.8 * left_trusted
+    np.testing.assert_array_equal(shrink_toward_prior(measured, prior, 0.0), measured)  # an exact tracker: trust it
+    with pytest.raises(ValueError, match="prior_sigma"):
+        shrink_toward_prior(measured, 0.0, error)
