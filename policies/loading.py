@@ -272,7 +272,7 @@ class ResidualModelPolicy:
         if len(batch) != 1:
             raise ValueError(f"{self.source}: a tool-offset-observing residual drives one env, got a batch of {len(batch)}")
         if self.tool_offset is None or episode_starts(batch, episode_start)[0]:
-            self.tool_offset = np.array([self.measure_tool_offset().offset])
+            self.tool_offset = np.array([self.measure_tool_offset().best_estimate])
 
     def reset(self) -> None:
         self.tool_offset = None

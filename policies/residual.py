@@ -354,7 +354,7 @@ class ResidualWrapper(gym.Wrapper):
     | 38+n      | `observe_forces` only: force on PSM1's grasp of the rim (0 when not holding; it slips above 7 N) | 10 N | `AVSIEnv.grip_forces` |
     | 39+n      | `observe_forces` only: force on PSM2's grip of the shunt (0 once released) | 10 N | as above |
     | next 2    | `observe_plan` only: 1 if this episode's controller dilates, 1 if it screws (else 0; Table I's ablations) | - | `plan_features` |
-    | next 3    | `observe_tool_offset` only: PSM2's calibration error (`p_seen - p_believed` of the shunt, world x, y, z), measured once at reset (0 if the shunt was not seen) | cm | `AVSIEnv.measure_tool_offset` |
+    | next 3    | `observe_tool_offset` only: PSM2's calibration error (`p_seen - p_believed` of the shunt, world x, y, z), measured once at reset (0 if the shunt was not seen; with a tracker's error, its `best_estimate`) | cm | `AVSIEnv.measure_tool_offset` |
     | last 3 per arm | `accumulate` only: each driven arm's path offset (world x, y, z) | cm | `PathOffsets` |
 
     The base observation (in metres there):
@@ -510,7 +510,7 @@ class ResidualWrapper(gym.Wrapper):
         if self.observe_plan:  # the plan is the episode's: it changes only with an ablation draw
             self._plan = plan_features(self.scripted.config)
         if self.observe_tool_offset:  # after every draw of the reset, so the episode is the one without it
-            self._tool_offset = self.env.unwrapped.measure_tool_offset().offset
+            self._tool_offset = self.env.unwrapped.measure_tool_offset().best_estimate
         res_obs = self._observe(obs, starting=True)
         self.shaped.reset(self.env.unwrapped)
         experiment = experiment_of(self.scripted.config)

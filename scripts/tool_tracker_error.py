@@ -15,10 +15,12 @@ processes, and prints one JSON line: successes, D, S and the failed trials' indi
 |---|---|---|
 | ``scripted`` | the scripted controller | (it measures nothing) |
 | ``residual`` | the shipped ``residual`` | 0 (the simulator's measurement) |
-| ``residual_err0.25mm`` | as above | 0.25 mm |
+| ``residual_err0.25mm`` | as above, correcting by the measurement's ``expected`` (``shrink_toward_prior``) | 0.25 mm |
 | ``residual_err0.5mm`` | as above | 0.5 mm |
 | ``residual_err1mm`` | as above | 1 mm |
-| ``residual_err0.5mm_shrunk`` | as above, the measurement first shrunk toward 0 by the share a 0.5 mm error leaves (``avsi_gym.perception.tool.shrink_toward_prior``, 0.59 for the 0.6 mm calibration error) | 0.5 mm |
+| ``residual_err0.25mm_trusted`` | as above, correcting by the whole measurement (``offset``) | 0.25 mm |
+| ``residual_err0.5mm_trusted`` | as above | 0.5 mm |
+| ``residual_err1mm_trusted`` | as above | 1 mm |
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from dev_trials import parse_variant_args, run_variant_trials
 
 VARIANTS: dict[str, float] = {
     "residual": 0.0, "residual_err0.25mm": 0.25, "residual_err0.5mm": 0.5, "residual_err1mm": 1.0,
-    "residual_err0.5mm_shrunk": 0.5,
+    "residual_err0.25mm_trusted": 0.25, "residual_err0.5mm_trusted": 0.5, "residual_err1mm_trusted": 1.0,
 }
 """The variants of the module docstring's table -> the tracker's error, mm per axis."""
 
@@ -44,8 +46,8 @@ def run_one(variant: str, cell_key: str, seed: int) -> dict:
     experiment, angle, od = cell_key.split("/")
     cell = Cell(experiment, float(angle.removesuffix("deg")), float(od.removesuffix("mm")))
     env = make_env(cell, "unet", tool_tracker_error_mm=VARIANTS.get(variant, 0.0))
-    if variant.endswith("_shrunk"):
-        _shrink_measurements(env.unwrapped)
+    if variant.endswith("_trusted"):
+        _trust_measurements(env.unwrapped)
     policy = load_policy("scripted" if variant == "scripted" else "residual", env, experiment_config(experiment))
     try:
         info, _ = run_episode(env, policy, seed)
@@ -54,20 +56,12 @@ def run_one(variant: str, cell_key: str, seed: int) -> dict:
     return {"ok": bool(info["is_success"]), "mode": info["failure_mode"]}
 
 
-def _shrink_measurements(base) -> None:
-    """Make ``base.measure_tool_offset`` return its measurement shrunk toward 0 (``shrink_toward_prior``)."""
+def _trust_measurements(base) -> None:
+    """Make ``base.measure_tool_offset`` give the whole measurement as its best estimate (no ``expected``)."""
     from dataclasses import replace
 
-    from avsi_gym.perception.tool import shrink_toward_prior
-
     measure = base.measure_tool_offset
-
-    def shrunk(rng=None):
-        estimate = measure(rng)
-        prior, error = base.noise.calibration_sigma, base.noise.tool_tracker_sigma
-        return replace(estimate, offset=shrink_toward_prior(estimate.offset, prior, error))
-
-    base.measure_tool_offset = shrunk
+    base.measure_tool_offset = lambda rng=None: replace(measure(rng), expected=None)
 
 
 def main() -> None:

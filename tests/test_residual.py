@@ -780,3 +780,17 @@ def test_the_shipped_residuals_load_with_their_training_metadata(name):
     action, _ = policy.predict(obs, episode_start=[True])
     assert action.shape == (14,) and np.all(np.abs(action) <= 1)
     env.close()
+
+
+def test_a_residual_sees_the_tool_offset_a_noisy_tracker_implies_not_its_raw_measurement():
+    """With a tracker's error (the env's tool_tracker_error_mm) the wrapper shows the residual
+    the measurement's best estimate (shrunk toward 0), the correction a noisy measurement warrants."""
+    env = gym.make("AVSI/DilationResidual-v0", observe_tool_offset=True, randomize=True,
+                   tool_tracker_error_mm=0.5, **ORACLE)  # fmt: skip
+    obs, _ = env.reset(seed=SEED)
+    base = env.unwrapped
+    base.reset(seed=SEED)  # the wrapper measured right after this reset: so does this
+    estimate = base.measure_tool_offset()
+    np.testing.assert_array_equal(obs[-3:], estimate.best_estimate / 0.01)
+    assert np.abs(estimate.best_estimate).sum() < np.abs(estimate.offset).sum()
+    env.close()

@@ -102,7 +102,17 @@ def test_a_tool_tracker_error_spreads_the_measurement_by_its_size_and_is_refused
         noisy.reset(seed=seed)
         errors.append(base.measure_tool_offset().offset - base.sim.arms["psm2"].calibration_offset)
     noisy.reset(seed=5)
-    np.testing.assert_array_equal(base.measure_tool_offset().offset - base.sim.arms["psm2"].calibration_offset, errors[-1])
+    estimate = base.measure_tool_offset()
+    np.testing.assert_array_equal(estimate.offset - base.sim.arms["psm2"].calibration_offset, errors[-1])
+    # What a residual corrects by: the measurement shrunk by what a 0.5 mm error implies for a 0.6 mm one.
+    share = base.noise.calibration_sigma**2 / (base.noise.calibration_sigma**2 + 0.5e-3**2)
+    np.testing.assert_allclose(estimate.best_estimate, share * estimate.offset, rtol=1e-12)
+    noisy.reset(seed=5)
+    exact = gym.make("AVSI/ShuntInsertion-v0", **ORACLE)
+    exact.reset(seed=5)
+    plain = exact.unwrapped.measure_tool_offset()
+    assert plain.expected is None and plain.best_estimate is plain.offset  # an exact tracker: the measurement
+    exact.close()
     rms = float(np.sqrt(np.mean(np.square(errors))))
     assert 0.25e-3 < rms < 0.8e-3, rms  # 18 draws of sigma 0.5 mm, the tracker's own error 0.02 mm at most
     noisy.close()

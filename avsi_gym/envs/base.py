@@ -31,7 +31,7 @@ from avsi_gym.outcome import shunt_enclosure
 from avsi_gym.perception.frames import RGBDFrame
 from avsi_gym.perception.oracle import OraclePerception, RimEstimate, observe_points
 from avsi_gym.perception.render import ROI_CAMERA, capture, depth_edges, structured_light_depth
-from avsi_gym.perception.tool import ToolOffsetEstimate, estimate_tool_offset, render_shunt
+from avsi_gym.perception.tool import ToolOffsetEstimate, estimate_tool_offset, render_shunt, shrink_toward_prior
 from avsi_gym.scene.builder import camera_pose, vessel_frame
 from avsi_gym.scene.spec import DEG, MM, NoiseSpec, SceneSpec
 from avsi_gym.scene.vessel import RimIrregularity
@@ -216,8 +216,9 @@ class AVSIEnv(gym.Env):
         the rim frames, drawn from ``rng`` (default: the env's generator), and compares the
         shunt's points with those of the shunt rendered where PSM2 reports it
         (:func:`avsi_gym.perception.tool.estimate_tool_offset`). With ``tool_tracker_error_mm``
-        (and noise on) a real tracker's error is added to it, per axis, from ``rng`` too.
-        Nothing in the physics changes.
+        (and noise on) a real tracker's error is added to it, per axis, from ``rng`` too, and
+        ``expected`` is what that measurement says of the error (``shrink_toward_prior`` with
+        ``NoiseSpec.calibration_sigma``; a residual corrects by it). Nothing in the physics changes.
         """
         if self.sim is None:
             raise RuntimeError("call reset() before measure_tool_offset()")
@@ -239,7 +240,9 @@ class AVSIEnv(gym.Env):
         sigma = self.noise.tool_tracker_sigma
         if not (self.noise.enabled and sigma > 0.0 and estimate.found):  # no draw at 0: measurements stay as they were
             return estimate
-        return replace(estimate, offset=estimate.offset + rng.normal(0.0, sigma, 3))
+        measured = estimate.offset + rng.normal(0.0, sigma, 3)
+        expected = shrink_toward_prior(measured, self.noise.calibration_sigma, sigma) if self.noise.calibration_sigma > 0 else None
+        return replace(estimate, offset=measured, expected=expected)
 
     def _settle(self, seconds: float) -> None:
         for _ in range(int(round(seconds / self.control_dt))):

@@ -44,6 +44,14 @@ class ToolOffsetEstimate:
     n_points: int
     """Shunt pixels with a depth in the camera's frame."""
     found: bool
+    expected: np.ndarray | None = None
+    """The calibration error to expect given ``offset`` from a tracker that errs
+    (:func:`shrink_toward_prior`), world, m; None: ``offset`` itself (a tracker taken as exact)."""
+
+    @property
+    def best_estimate(self) -> np.ndarray:
+        """What to correct by: ``expected`` where the tracker errs, else the measurement."""
+        return self.offset if self.expected is None else self.expected
 
 
 SHUNT_GEOM = "shunt_wall"
