@@ -1,12 +1,14 @@
 """What the dev-seed variant scripts share: their command line and their pool of trials.
 
-``slack_rule_variants.py`` and ``psm2_rule_variants.py`` each run one variant of a rule on the
-first ``--trials`` trial seeds of ``--seed`` of one Table I cell, on ``--workers`` processes.
+``slack_rule_variants.py``, ``psm2_rule_variants.py``, ``oracle_calibration.py`` and
+``tool_tracker_error.py`` each run one variant on the first ``--trials`` trial seeds of
+``--seed`` of one Table I cell, on ``--workers`` processes.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor
@@ -44,3 +46,16 @@ def run_variant_trials(run_one: Callable[[str, str, int], Any], args: argparse.N
         jobs = pool.map(run_one, [args.variant] * len(seeds), [args.cell] * len(seeds), seeds)
         results = list(tqdm(jobs, total=len(seeds), desc=f"{args.variant} {args.cell}", unit="trial"))
     return results, time.perf_counter() - start
+
+
+def print_outcome_counts(description: str, variants: Iterable[str], run_one: Callable[[str, str, int], dict]) -> None:
+    """A variant script's main: run ``run_one`` (whose results have ``ok`` and ``mode``) on the
+    command line's trials and print one JSON line: successes, D, S and the failed trials' indices."""
+    args, seeds = parse_variant_args(description, variants)
+    results, wall = run_variant_trials(run_one, args, seeds)
+    print(json.dumps({
+        "variant": args.variant, "cell": args.cell, "seed": args.seed, "trials": args.trials,
+        "successes": sum(r["ok"] for r in results), "D": sum(r["mode"] == "D" for r in results),
+        "S": sum(r["mode"] == "S" for r in results),
+        "failed_trials": [i for i, r in enumerate(results) if not r["ok"]], "wall_s": round(wall),
+    }))  # fmt: skip

@@ -20,11 +20,10 @@ failed trials' indices.
 
 from __future__ import annotations
 
-import json
 import os
 
 import numpy as np
-from dev_trials import parse_variant_args, run_variant_trials
+from dev_trials import print_outcome_counts
 
 VARIANTS: dict[str, tuple[str, ...]] = {
     "zero_psm2": ("psm2",), "zero_psm1": ("psm1",), "slack_zero_psm2": ("psm2",), "residual_zero_psm1": ("psm1",),
@@ -62,14 +61,7 @@ def run_one(variant: str, cell_key: str, seed: int) -> dict:
 
 
 def main() -> None:
-    args, seeds = parse_variant_args(__doc__.split("\n")[0], VARIANTS)
-    results, wall = run_variant_trials(run_one, args, seeds)
-    print(json.dumps({
-        "variant": args.variant, "cell": args.cell, "seed": args.seed, "trials": args.trials,
-        "successes": sum(r["ok"] for r in results), "D": sum(r["mode"] == "D" for r in results),
-        "S": sum(r["mode"] == "S" for r in results),
-        "failed_trials": [i for i, r in enumerate(results) if not r["ok"]], "wall_s": round(wall),
-    }))  # fmt: skip
+    print_outcome_counts(__doc__.split("\n")[0], VARIANTS, run_one)
 
 
 if __name__ == "__main__":

@@ -25,10 +25,9 @@ processes, and prints one JSON line: successes, D, S and the failed trials' indi
 
 from __future__ import annotations
 
-import json
 import os
 
-from dev_trials import parse_variant_args, run_variant_trials
+from dev_trials import print_outcome_counts
 
 VARIANTS: dict[str, float] = {
     "residual": 0.0, "residual_err0.25mm": 0.25, "residual_err0.5mm": 0.5, "residual_err1mm": 1.0,
@@ -65,14 +64,7 @@ def _trust_measurements(base) -> None:
 
 
 def main() -> None:
-    args, seeds = parse_variant_args(__doc__.split("\n")[0], VARIANTS)
-    results, wall = run_variant_trials(run_one, args, seeds)
-    print(json.dumps({
-        "variant": args.variant, "cell": args.cell, "seed": args.seed, "trials": args.trials,
-        "successes": sum(r["ok"] for r in results), "D": sum(r["mode"] == "D" for r in results),
-        "S": sum(r["mode"] == "S" for r in results),
-        "failed_trials": [i for i, r in enumerate(results) if not r["ok"]], "wall_s": round(wall),
-    }))  # fmt: skip
+    print_outcome_counts(__doc__.split("\n")[0], VARIANTS, run_one)
 
 
 if __name__ == "__main__":
