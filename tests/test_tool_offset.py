@@ -132,5 +132,6 @@ def test_shrinking_a_noisy_measurement_toward_the_prior_leaves_less_error_than_t
     assert abs(left_trusted - error) < 0.02 * error
     assert abs(left_shrunk - expected) < 0.02 * expected and left_shrunk < 0.8 * left_trusted
     np.testing.assert_array_equal(shrink_toward_prior(measured, prior, 0.0), measured)  # an exact tracker: trust it
+    assert not shrink_toward_prior(measured, 0.0, error).any()  # no calibration error: nothing to correct
     with pytest.raises(ValueError, match="prior_sigma"):
-        shrink_toward_prior(measured, 0.0, error)
+        shrink_toward_prior(measured, -1e-3, error)

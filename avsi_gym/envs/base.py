@@ -241,7 +241,7 @@ class AVSIEnv(gym.Env):
         if not (self.noise.enabled and sigma > 0.0 and estimate.found):  # no draw at 0: measurements stay as they were
             return estimate
         measured = estimate.offset + rng.normal(0.0, sigma, 3)
-        expected = shrink_toward_prior(measured, self.noise.calibration_sigma, sigma) if self.noise.calibration_sigma > 0 else None
+        expected = shrink_toward_prior(measured, self.noise.calibration_sigma, sigma)
         return replace(estimate, offset=measured, expected=expected)
 
     def _settle(self, seconds: float) -> None:

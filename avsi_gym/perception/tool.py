@@ -115,8 +115,11 @@ def shrink_toward_prior(offset: np.ndarray, prior_sigma: float, error_sigma: flo
     """The expected calibration error given a measurement ``offset`` that errs by ``error_sigma``
     per axis, for an error drawn with ``prior_sigma`` per axis (both zero-mean Gaussian, m): the
     measurement times ``prior_sigma**2 / (prior_sigma**2 + error_sigma**2)``. Correcting by all of a
-    noisy measurement adds its error; by this share, the error left is the smallest it can be."""
-    if prior_sigma <= 0.0 or error_sigma < 0.0:
-        raise ValueError(f"need prior_sigma > 0 and error_sigma >= 0, got {prior_sigma!r} and {error_sigma!r}")
+    noisy measurement adds its error; by this share, the error left is the smallest it can be.
+    With ``prior_sigma`` 0 there is no error to correct: 0."""
+    if not (prior_sigma >= 0.0 and error_sigma >= 0.0):
+        raise ValueError(f"need prior_sigma >= 0 and error_sigma >= 0, got {prior_sigma!r} and {error_sigma!r}")
+    if prior_sigma == 0.0:
+        return np.zeros_like(np.asarray(offset, dtype=np.float64))
     return np.asarray(offset, dtype=np.float64) * (prior_sigma**2 / (prior_sigma**2 + error_sigma**2))
 
