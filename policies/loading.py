@@ -246,6 +246,8 @@ class ResidualModelPolicy:
             scripted_obs, offsets = self.path.nominal(batch), self.path.flat()
         base, _ = self.scripted.predict(scripted_obs, episode_start=episode_start, deterministic=True)
         base = np.clip(base, -1.0, 1.0).astype(np.float32)
+        if not self.acting:  # an experiment outside its act_in: the controller alone, nothing to measure or ask
+            return (base[0] if single else base), None
         forces = None
         if self.read_forces is not None:
             if len(batch) != 1:
@@ -257,8 +259,8 @@ class ResidualModelPolicy:
         residual, _ = self.model.predict(res_obs, deterministic=deterministic)
         residual = apply_deadband(np.clip(residual, -1.0, 1.0), self.deadband)
         residual = expand_residual(residual, self.action_dims, self.alpha.size)
-        active = np.array([self.acting and ObsView(o).stage_name in TASK_STAGES[self.task] for o in batch])
-        # Outside its stages (or its act_in) the model adds nothing, and an accumulated path offset stays put.
+        active = np.array([ObsView(o).stage_name in TASK_STAGES[self.task] for o in batch])
+        # Outside its stages the model adds nothing, and an accumulated path offset stays put.
         residual = np.where(active[:, None], residual, 0.0)
         total = base.copy()
         if self.path is not None:

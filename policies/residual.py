@@ -471,7 +471,6 @@ class ResidualWrapper(gym.Wrapper):
         self._tool_offset = np.zeros(N_TOOL_OFFSET) if self.observe_tool_offset else None  # reset() measures it
         self._base_action = np.zeros(self.n_action, dtype=np.float32)
         self._plan = plan_features(self.scripted_config) if self.observe_plan else None  # reset() sets each episode's
-        self._acting = acts_in(self.act_in, self.scripted_config)  # reset() sets each episode's
 
     def _observe(self, obs: np.ndarray, starting: bool) -> np.ndarray:
         """Ask the controller for this observation's action (once: it is stateful)."""
@@ -506,7 +505,6 @@ class ResidualWrapper(gym.Wrapper):
             self._set_ablation(self._draw_experiment(seed))
         obs, info = self.env.reset(seed=seed, options=options)
         self.scripted.reset()
-        self._acting = acts_in(self.act_in, self.scripted.config)
         if self.observe_plan:  # the plan is the episode's: it changes only with an ablation draw
             self._plan = plan_features(self.scripted.config)
         if self.observe_tool_offset:  # after every draw of the reset, so the episode is the one without it
@@ -524,7 +522,7 @@ class ResidualWrapper(gym.Wrapper):
             raise ValueError(f"residual action contains NaN or infinite values at {np.flatnonzero(~np.isfinite(res)).tolist()}")
         base = self._base_action
         res = apply_deadband(np.clip(res, -1.0, 1.0), self.deadband)
-        if not self._acting:  # an experiment outside act_in: the scripted controller alone
+        if not acts_in(self.act_in, self.scripted.config):  # an experiment outside act_in: the scripted controller alone
             res = np.zeros_like(res)
         full = expand_residual(res, self.action_dims, self.n_action)
         total = self.path.compose(base, full, self.alpha)[0] if self.path is not None else compose(base, full, self.alpha)

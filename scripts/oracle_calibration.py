@@ -29,6 +29,8 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "zero_psm2": ("psm2",), "zero_psm1": ("psm1",), "slack_zero_psm2": ("psm2",), "residual_zero_psm1": ("psm1",),
 }
 """The variants of the module docstring's table -> the arms whose calibration error is set to 0."""
+POLICIES: dict[str, str] = {"slack": "demo:slack_for_wide_screw", "residual": "residual"}
+"""A variant's name prefix -> the policy it runs (otherwise the scripted controller)."""
 
 
 def run_one(variant: str, cell_key: str, seed: int) -> dict:
@@ -51,7 +53,7 @@ def run_one(variant: str, cell_key: str, seed: int) -> dict:
         return errors
 
     env.unwrapped._sample_errors = with_exact_arms
-    name = "demo:slack_for_wide_screw" if variant.startswith("slack") else "residual" if variant.startswith("residual") else "scripted"
+    name = next((policy for prefix, policy in POLICIES.items() if variant.startswith(prefix)), "scripted")
     policy = load_policy(name, env, experiment_config(experiment))
     try:
         info, _ = run_episode(env, policy, seed)

@@ -122,4 +122,3 @@ def shrink_toward_prior(offset: np.ndarray, prior_sigma: float, error_sigma: flo
     if prior_sigma == 0.0:
         return np.zeros_like(np.asarray(offset, dtype=np.float64))
     return np.asarray(offset, dtype=np.float64) * (prior_sigma**2 / (prior_sigma**2 + error_sigma**2))
-
