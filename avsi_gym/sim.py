@@ -402,14 +402,15 @@ class AVSISim:
         T[:3, 3] -= self.arms[name].calibration_offset
         return T
 
-    def data_with_shunt_arm_moved(self, shift: np.ndarray) -> mujoco.MjData:
-        """A copy of the current state, for rendering only, with PSM2's tool and the shunt
-        it holds moved by ``shift`` (m, world frame); the physics' own state is untouched."""
-        data = copy.copy(self.data)
+    def data_with_arm_moved(self, name: str, shift: np.ndarray, data: mujoco.MjData | None = None) -> mujoco.MjData:
+        """A copy of ``data`` (default: the current state), for rendering only, with arm ``name``'s
+        tool moved by ``shift`` (m, world frame), and the shunt with PSM2's tool while it holds it;
+        the physics' own state is untouched."""
+        data = copy.copy(self.data if data is None else data)
         q = self.model.jnt_qposadr
         for axis, delta in zip("xyz", np.asarray(shift, dtype=float)):
-            data.qpos[q[self.model.joint(f"psm2_{axis}").id]] += delta
-        if self.shunt_held:
+            data.qpos[q[self.model.joint(f"{name}_{axis}").id]] += delta
+        if name == "psm2" and self.shunt_held:
             data.qpos[self.shunt_free_qpos : self.shunt_free_qpos + 3] += shift
         mujoco.mj_kinematics(self.model, data)
         return data

@@ -20,6 +20,7 @@ The rules (:data:`DEMONSTRATIONS`):
 | ``slack_for_wide_screw`` | PSM1 world x, -1 | as above, when the controller's plan (observed) has the screw | the slips come with the screw; without one the slack only moves failures |
 | ``slack_back_off_and_seat`` | as above; and PSM2 world x, -1, up to 3 mm; PSM2 world z, -1, up to 2 mm | as above; x while PSM1's load is over 4.5 N, z while PSM2 screws | PSM2's unseen calibration error: a shunt in too far toward PSM1 drags the rim (the load shows it), one too high is caught at the rim |
 | ``slack_and_tool_offset`` | as ``slack_for_wide_screw``; and PSM2 world x, y, z, its path moved by minus the measured tool offset | the insertion (the offset: any shunt, any plan) | PSM2's calibration error, measured by the camera (``observe_tool_offset``) |
+| ``slack_and_arm_offsets`` | as ``slack_and_tool_offset``, on the whole task; and PSM1 world x, y, z, its path moved by minus its measured error | PSM1: from the start (x: the dilation only) | PSM1's calibration error moves its grasp (``observe_jaw_offset``) |
 | ``seat_deeper_while_screwing`` | PSM2 translation, along the rim's inward normal, up to 4 mm | PSM2 screws a shunt under 11 mm | the released 8 mm shunt tumbled in a 30 deg lumen (a simulator fault, since fixed) |
 
 Each rule also names the residual it was measured on (its ``MEASURED_ON``), so
@@ -41,10 +42,12 @@ from avsi_gym.scene.spec import DEG
 from policies.residual import (
     FEATURE_SCALE,
     FORCE_SCALE,
+    N_JAW_OFFSET,
     N_OFFSET_AXES,
     N_TOOL_OFFSET,
     PATH_OFFSET_LIMIT,
     PLAN_FIELDS,
+    jaw_offset_index,
     plan_index,
     residual_observation_space,
     tool_offset_index,
@@ -68,7 +71,7 @@ class PathRule:
         self.n_action = len(action_dims)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.n_action,), dtype=np.float32)
         self.observation_space: spaces.Box | None = None  # known once the residual is (from_residual_config)
-        self.observe_forces = self.observe_plan = self.observe_tool_offset = False
+        self.observe_forces = self.observe_plan = self.observe_tool_offset = self.observe_jaw_offset = False
 
     @classmethod
     def from_residual_config(cls, config: dict[str, Any], **kwargs: Any):
@@ -79,8 +82,10 @@ class PathRule:
         rule = cls(config["action_dims"], **kwargs)
         rule.observe_forces, rule.observe_plan = bool(config.get("observe_forces")), bool(config.get("observe_plan"))
         rule.observe_tool_offset = bool(config.get("observe_tool_offset"))
+        rule.observe_jaw_offset = bool(config.get("observe_jaw_offset"))
         rule.observation_space = residual_observation_space(
-            2 * ARM_ACTION_DIM, rule.observe_forces, True, rule.observe_plan, rule.observe_tool_offset
+            2 * ARM_ACTION_DIM, rule.observe_forces, True, rule.observe_plan, rule.observe_tool_offset,
+            rule.observe_jaw_offset,
         )
         return rule
 
@@ -379,6 +384,74 @@ class SlackAndToolOffset(SlackForWideScrew):
         return action
 
 
+PSM1_TRANSLATION = (0, 1, 2)
+"""Action indices of PSM1's world-frame translation (the rim arm)."""
+DILATION_STAGE = OBS_LAYOUT["stage"][0] + STAGES.index("dilation")
+"""Observation index of the one-hot stage entry for the dilation."""
+
+
+class SlackAndArmOffsets(SlackAndToolOffset):
+    """:class:`SlackAndToolOffset`; and PSM1's path moved by minus its calibration error too, from the start.
+
+    Why: with PSM1's calibration error also set to 0 (an oracle), the shipped model (which
+    corrects PSM2 by its measurement) had 96 of 100 dev trials at 0 deg / 14 mm (D 2, S 2)
+    against its 92. The error matters at the grasp: PSM1 takes the rim off the point the
+    camera chose, by the error. The same oracle applied only once the insertion starts (PSM1
+    then moved by minus the error, as an insertion-stage residual could) had 91: too late. So
+    this rule runs on the whole task (``AVSI/ShuntInsertionResidual-v0``) and observes PSM1's
+    error as the camera measured it by its jaw at the start (``observe_jaw_offset``):
+
+    - PSM1's y and z: its accumulated path offset driven to minus the measured error in every
+      stage, proportionally, as PSM2's is (so the grasp lands where the camera planned it).
+    - PSM1's x: the same in the dilation stage; in the insertion, only the slack of
+      ``slack_for_wide_screw`` (which moves it along -x), so the correction does not undo it.
+    - PSM2: as :class:`SlackAndToolOffset` (in the insertion stage).
+    """
+
+    NAME = "slack_and_arm_offsets"
+    MEASURED_ON: dict[str, Any] = {
+        **SlackAndToolOffset.MEASURED_ON,
+        "task": "full",
+        # PSM1 and PSM2 x, y, z up to 3.75 mm/s each.
+        "alpha": [0.15] * 3 + [0.0] * (ARM_ACTION_DIM - 3) + [0.15] * 3 + [0.0] * (ARM_ACTION_DIM - 3),
+        "action_dims": [*PSM1_TRANSLATION, *PSM2_TRANSLATION],
+        "observe_jaw_offset": True,
+    }
+    """As ``slack_and_tool_offset``'s, on the whole task, with PSM1's translation driven and its measured error observed."""
+
+    def __init__(self, action_dims: Sequence[int], push: float = -1.0, threshold: float = -0.05,
+                 min_shunt_od: float = 11.0e-3, step_m: float = 0.15e-3) -> None:  # fmt: skip
+        super().__init__(action_dims, push, threshold, min_shunt_od, step_m)
+        dims = [int(d) for d in action_dims]
+        if not set(PSM1_TRANSLATION) <= set(dims):
+            raise ValueError(f"{self.NAME} drives PSM1's translation (actions {list(PSM1_TRANSLATION)}) too; "
+                             f"the residual acts on {dims}")  # fmt: skip
+        self.psm1_index = [dims.index(d) for d in PSM1_TRANSLATION]
+
+    @classmethod
+    def from_residual_config(cls, config: dict[str, Any], **kwargs: Any):
+        if config.get("task") != "full":
+            raise ValueError(f"{cls.NAME} needs a residual on the whole task (task 'full', AVSI/ShuntInsertionResidual-v0): "
+                             f"PSM1's error matters at the grasp; got task {config.get('task')!r}")  # fmt: skip
+        rule = super().from_residual_config(config, **kwargs)
+        if not rule.observe_jaw_offset:
+            raise ValueError(f"{cls.NAME} needs a residual that observes PSM1's jaw offset (observe_jaw_offset=True)")
+        start = jaw_offset_index(2 * ARM_ACTION_DIM, rule.observe_forces, rule.observe_plan, rule.observe_tool_offset)
+        rule.jaw_slice = slice(start, start + N_JAW_OFFSET)
+        return rule
+
+    def actions(self, obs: np.ndarray) -> np.ndarray:
+        action = super().actions(obs)
+        measured = obs[:, self.jaw_slice] * FEATURE_SCALE  # p_seen - p_believed of PSM1's jaw, cm -> m
+        psm1_offset = obs[:, -2 * N_OFFSET_AXES : -N_OFFSET_AXES] * FEATURE_SCALE  # the first arm's path offset
+        push = np.clip((-measured - psm1_offset) / self.step_m, -1.0, 1.0)
+        dilating = obs[:, DILATION_STAGE] > 0.5
+        x, y, z = self.psm1_index
+        action[:, x] = np.where(dilating, push[:, 0], action[:, x])  # the slack's (0 or a push) after the dilation
+        action[:, [y, z]] = push[:, 1:]
+        return action
+
+
 class SeatDeeperWhileScrewing(PathRule):
     """Screw a small shunt deeper into the lumen before it is released.
 
@@ -437,7 +510,7 @@ class SeatDeeperWhileScrewing(PathRule):
 DEMONSTRATIONS: dict[str, type[PathRule]] = {
     rule.NAME: rule
     for rule in (SlackWhileStraightening, SlackForWideShunts, SlackForWideScrew, SlackBackOffAndSeat, SlackAndToolOffset,
-                 SeatDeeperWhileScrewing)
+                 SlackAndArmOffsets, SeatDeeperWhileScrewing)
 }
 """Demonstration rules by the name ``avsi-train``'s ``demo_policy`` gives."""
 
@@ -460,6 +533,7 @@ def demonstration_policy(name: str) -> tuple[PathRule, dict[str, Any]]:
 __all__ = [
     "DEMONSTRATIONS",
     "PathRule",
+    "SlackAndArmOffsets",
     "SlackAndToolOffset",
     "SlackBackOffAndSeat",
     "SeatDeeperWhileScrewing",

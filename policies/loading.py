@@ -37,6 +37,7 @@ from avsi_gym.envs.observation import OBS_DIM, ObsView
 from avsi_gym.motion import ARM_ACTION_DIM
 from policies.residual import (
     N_FORCES,
+    N_JAW_OFFSET,
     N_OFFSET_AXES,
     N_TOOL_OFFSET,
     PLAN_FIELDS,
@@ -207,8 +208,9 @@ class ResidualModelPolicy:
         accumulate = bool(residual.get("accumulate", False))
         observe_plan = bool(residual.get("observe_plan", False))
         observe_tool_offset = bool(residual.get("observe_tool_offset", False))
+        observe_jaw_offset = bool(residual.get("observe_jaw_offset", False))
         n_model = _check_spaces(model, n_env, self.source, observe_forces, action_dims, residual.get("task"), accumulate,
-                                observe_plan, observe_tool_offset)  # fmt: skip
+                                observe_plan, observe_tool_offset, observe_jaw_offset)  # fmt: skip
         self.task = residual.get("task") or ("dilation" if n_model == ARM_ACTION_DIM else "insertion")
         if "alpha" not in residual:
             warnings.warn(f"{self.source}: no metadata beside it; assuming the default alpha and task {self.task!r}",
@@ -220,8 +222,10 @@ class ResidualModelPolicy:
         self.dims = slice(0, n_model)  # a 7-wide (dilation) residual drives PSM1, the first arm
         self.action_dims = np.arange(n_model) if action_dims is None else np.asarray(action_dims, dtype=int)
         self.read_forces = _force_sensor(env, self.source) if observe_forces else None
-        self.measure_tool_offset = _tool_tracker(env, self.source) if observe_tool_offset else None
-        self.tool_offset: np.ndarray | None = None  # measured at each episode's start
+        # The calibration errors it observes, measured at each episode's start: PSM2's, then PSM1's.
+        self.trackers = [_tool_tracker(env, self.source, method) for method, observed in
+                         (("measure_tool_offset", observe_tool_offset), ("measure_jaw_offset", observe_jaw_offset)) if observed]  # fmt: skip
+        self.measured: np.ndarray | None = None
         trained = residual.get("scripted_config") or {}
         # The table's ablation (config) decides dilate/screw; the rest of the tuning is the training's.
         base_config = replace(ScriptedConfig(**trained), dilate=config.dilate, screw=config.screw) if config else ScriptedConfig(**trained)
@@ -253,9 +257,9 @@ class ResidualModelPolicy:
             if len(batch) != 1:
                 raise ValueError(f"{self.source}: a force-observing residual drives one env, got a batch of {len(batch)}")
             forces = np.array([self.read_forces()])
-        if self.measure_tool_offset is not None:
+        if self.trackers:
             self._measure_at_start(batch, episode_start)
-        res_obs = residual_observation(batch, base[:, self.dims], forces, offsets, self.plan, self.tool_offset)
+        res_obs = residual_observation(batch, base[:, self.dims], forces, offsets, self.plan, self.measured)
         residual, _ = self.model.predict(res_obs, deterministic=deterministic)
         residual = apply_deadband(np.clip(residual, -1.0, 1.0), self.deadband)
         residual = expand_residual(residual, self.action_dims, self.alpha.size)
@@ -270,14 +274,15 @@ class ResidualModelPolicy:
         return (total[0] if single else total), None
 
     def _measure_at_start(self, batch: np.ndarray, episode_start) -> None:
-        """PSM2's tool offset, measured once per episode, on its first observation (as the wrapper's reset)."""
+        """The calibration errors observed, measured once per episode, on its first observation (as the wrapper's reset)."""
         if len(batch) != 1:
-            raise ValueError(f"{self.source}: a tool-offset-observing residual drives one env, got a batch of {len(batch)}")
-        if self.tool_offset is None or episode_starts(batch, episode_start)[0]:
-            self.tool_offset = np.array([self.measure_tool_offset().best_estimate])
+            raise ValueError(f"{self.source}: a residual that observes measured tool offsets drives one env, "
+                             f"got a batch of {len(batch)}")  # fmt: skip
+        if self.measured is None or episode_starts(batch, episode_start)[0]:
+            self.measured = np.concatenate([measure().best_estimate for measure in self.trackers])[None]
 
     def reset(self) -> None:
-        self.tool_offset = None
+        self.measured = None
         self.scripted.reset()
         if self.path is not None:
             self.path.clear()
@@ -286,7 +291,7 @@ class ResidualModelPolicy:
 def _check_spaces(model, n_env: int, source: Path, observe_forces: bool = False,
                   action_dims: list[int] | None = None, task: str | None = None,
                   accumulate: bool = False, observe_plan: bool = False,
-                  observe_tool_offset: bool = False) -> int:  # fmt: skip
+                  observe_tool_offset: bool = False, observe_jaw_offset: bool = False) -> int:  # fmt: skip
     """The size of the base action the model corrects (7 per arm), after checking
     that it fits a residual on this env. ``action_dims``: a compact residual's
     dimensions (its metadata), None for a residual of whole arms."""
@@ -305,7 +310,7 @@ def _check_spaces(model, n_env: int, source: Path, observe_forces: bool = False,
         raise PolicyLoadError(f"{source}: a residual for {n_model} action dimensions cannot drive this env's {n_env}")
     n_forces = N_FORCES if observe_forces else 0
     n_plan = len(PLAN_FIELDS) if observe_plan else 0
-    n_tool = N_TOOL_OFFSET if observe_tool_offset else 0
+    n_tool = N_TOOL_OFFSET * observe_tool_offset + N_JAW_OFFSET * observe_jaw_offset
     n_offsets = N_OFFSET_AXES * (n_model // ARM_ACTION_DIM) if accumulate else 0
     expected = (OBS_DIM + n_model + n_forces + n_plan + n_tool + n_offsets,)
     if obs.shape != expected:
@@ -333,15 +338,17 @@ def _force_sensor(env: gym.Env, source: Path):
     return read
 
 
-def _tool_tracker(env: gym.Env, source: Path):
-    """Where a residual with ``observe_tool_offset`` gets PSM2's measured calibration error:
-    ``env.unwrapped.measure_tool_offset()`` (``AVSIEnv.measure_tool_offset``, the simulator's camera)."""
-    measure = getattr(env.unwrapped, "measure_tool_offset", None)
+def _tool_tracker(env: gym.Env, source: Path, method: str = "measure_tool_offset"):
+    """Where a residual with ``observe_tool_offset`` (``observe_jaw_offset``) gets PSM2's (PSM1's)
+    measured calibration error: ``env.unwrapped.measure_tool_offset()`` (``measure_jaw_offset()``;
+    ``AVSIEnv``'s, the simulator's camera)."""
+    measure = getattr(env.unwrapped, method, None)
     if not callable(measure):
+        arm = "PSM2's tool" if method == "measure_tool_offset" else "PSM1's jaw"
         raise PolicyLoadError(
-            f"{source}: the model observes PSM2's tool offset as a camera measures it, and "
-            f"{type(env.unwrapped).__name__} cannot measure it (it has no measure_tool_offset(); "
-            "avsi-dvrk run has no shunt tracker yet; on a dVRK, --policy residual_v3 needs none)"
+            f"{source}: the model observes {arm} offset as a camera measures it, and "
+            f"{type(env.unwrapped).__name__} cannot measure it (it has no {method}(); "
+            "avsi-dvrk run has no tool tracker yet; on a dVRK, --policy residual_v3 needs none)"
         )
     return measure
 

@@ -79,6 +79,10 @@ N_OFFSET_AXES = 3
 N_TOOL_OFFSET = 3
 """A residual with ``observe_tool_offset`` sees PSM2's calibration error as the camera measures it
 (``AVSIEnv.measure_tool_offset``: ``p_seen - p_believed`` of the shunt, world x, y, z, cm)."""
+N_JAW_OFFSET = 3
+"""A residual with ``observe_jaw_offset`` sees PSM1's calibration error as the camera measured it
+(``AVSIEnv.measure_jaw_offset``: ``p_seen - p_believed`` of its jaw at the start, world x, y, z, cm),
+after PSM2's when it sees that too."""
 TOOL_OFFSET_BOUND = 1.0
 """Bound of each measured tool-offset entry in the observation space, cm (10 mm; the errors are about 1 mm)."""
 
@@ -127,7 +131,8 @@ def residual_observation(
     the scripted action, when given the grip forces (N, see
     :meth:`avsi_gym.envs.base.AVSIEnv.grip_forces`) over :data:`FORCE_SCALE`, when
     given the controller's plan (:func:`plan_features`) as it is, when given PSM2's
-    measured tool offset (m, :meth:`avsi_gym.envs.base.AVSIEnv.measure_tool_offset`)
+    measured calibration errors (m, :meth:`avsi_gym.envs.base.AVSIEnv.measure_tool_offset`,
+    then :meth:`~avsi_gym.envs.base.AVSIEnv.measure_jaw_offset`, as :func:`measured_offsets`)
     in centimetres, and when given the path offsets (m, :class:`PathOffsets`) in
     centimetres. Works on one observation or a batch (rows)."""
     o = np.array(obs, dtype=np.float64, ndmin=2)
@@ -167,13 +172,29 @@ def tool_offset_index(n_action: int, observe_forces: bool, observe_plan: bool) -
     return plan_index(n_action, observe_forces) + (len(PLAN_FIELDS) if observe_plan else 0)
 
 
+def jaw_offset_index(n_action: int, observe_forces: bool, observe_plan: bool, observe_tool_offset: bool) -> int:
+    """Where PSM1's measured jaw offset starts in a residual observation with ``observe_jaw_offset``."""
+    return tool_offset_index(n_action, observe_forces, observe_plan) + (N_TOOL_OFFSET if observe_tool_offset else 0)
+
+
+def measured_offsets(env: gym.Env, observe_tool_offset: bool, observe_jaw_offset: bool) -> np.ndarray | None:
+    """The calibration errors a residual observes, measured now (m, world; each its ``best_estimate``):
+    PSM2's, then PSM1's, those asked for; None if neither. Call it after the reset: its depth
+    noise is drawn last, so the episode is the one without it."""
+    base = env.unwrapped
+    parts = [base.measure_tool_offset().best_estimate] if observe_tool_offset else []
+    parts += [base.measure_jaw_offset().best_estimate] if observe_jaw_offset else []
+    return np.concatenate(parts) if parts else None
+
+
 def residual_observation_space(
     n_action: int, observe_forces: bool = False, accumulate: bool = False, observe_plan: bool = False,
-    observe_tool_offset: bool = False,
+    observe_tool_offset: bool = False, observe_jaw_offset: bool = False,
 ) -> spaces.Box:
     """Bounds of :func:`residual_observation` for an ``n_action``-wide base action,
     with the grip forces or without, with the controller's plan or without, with
-    PSM2's measured tool offset or without, with the path offsets (``accumulate``) or without."""
+    PSM2's measured tool offset or without, with PSM1's measured jaw offset or without,
+    with the path offsets (``accumulate``) or without."""
     low, high = observation_bounds()
     for name in RELATIVE_FIELDS:  # a difference of two bounded points
         b0, b1 = OBS_LAYOUT[name]
@@ -185,7 +206,7 @@ def residual_observation_space(
     assert low.shape == (OBS_DIM,)
     n_forces = N_FORCES if observe_forces else 0
     n_plan = len(PLAN_FIELDS) if observe_plan else 0
-    n_tool = N_TOOL_OFFSET if observe_tool_offset else 0
+    n_tool = (N_TOOL_OFFSET if observe_tool_offset else 0) + (N_JAW_OFFSET if observe_jaw_offset else 0)
     n_offsets = N_OFFSET_AXES * (n_action // ARM_ACTION_DIM) if accumulate else 0
     offset_bound = PATH_OFFSET_LIMIT / FEATURE_SCALE
     low = np.concatenate([low, -np.ones(n_action), np.zeros(n_forces + n_plan), np.full(n_tool, -TOOL_OFFSET_BOUND),
@@ -345,7 +366,8 @@ class ResidualWrapper(gym.Wrapper):
     (`residual_observation`), followed by the scripted action the residual will
     be added to; with `observe_forces=True`, `(40 + n,)`: the two grip forces follow;
     with `observe_plan=True` two more entries, the controller's plan, follow them;
-    with `observe_tool_offset=True` three more, PSM2's calibration error as the camera measures it.
+    with `observe_tool_offset=True` three more, PSM2's calibration error as the camera measures it;
+    with `observe_jaw_offset=True` three more, PSM1's.
 
     | index     | observation                          | unit | source |
     |-----------|--------------------------------------|------|--------|
@@ -355,6 +377,7 @@ class ResidualWrapper(gym.Wrapper):
     | 39+n      | `observe_forces` only: force on PSM2's grip of the shunt (0 once released) | 10 N | as above |
     | next 2    | `observe_plan` only: 1 if this episode's controller dilates, 1 if it screws (else 0; Table I's ablations) | - | `plan_features` |
     | next 3    | `observe_tool_offset` only: PSM2's calibration error (`p_seen - p_believed` of the shunt, world x, y, z), measured once at reset (0 if the shunt was not seen; with a tracker's error, its `best_estimate`) | cm | `AVSIEnv.measure_tool_offset` |
+    | next 3    | `observe_jaw_offset` only: PSM1's calibration error (`p_seen - p_believed` of its jaw, world x, y, z), as the camera saw it at the episode's start (0 if not seen; with a tracker's error, its `best_estimate`) | cm | `AVSIEnv.measure_jaw_offset` |
     | last 3 per arm | `accumulate` only: each driven arm's path offset (world x, y, z) | cm | `PathOffsets` |
 
     The base observation (in metres there):
@@ -409,6 +432,7 @@ class ResidualWrapper(gym.Wrapper):
     | `observe_forces`  | False    | append the two grip forces to the observation |
     | `observe_plan`    | False    | append the controller's plan (dilate, screw) to the observation |
     | `observe_tool_offset` | False | append PSM2's calibration error as the camera measures it at reset (`avsi_gym.perception.tool`) |
+    | `observe_jaw_offset` | False | append PSM1's, measured by its jaw in the camera's view at the start |
     | `compact_action`  | False    | act only on the dimensions with `alpha > 0` |
     | `ablation_fraction` | 0.0    | share of episodes that are one of Table I's ablations (above) |
     | `accumulate`      | False    | translation residuals add up into a path offset (above) |
@@ -420,7 +444,7 @@ class ResidualWrapper(gym.Wrapper):
       `observe_forces`, `compact_action`, `ablation_fraction` and `accumulate` added later, off
       by default (the default observation, action and episodes are unchanged). `deadband`
       added later, 0 by default (no change); then `observe_plan`, then `observe_tool_offset`, off by default;
-      then `act_in`, None by default (acts in every experiment, as before).
+      then `act_in`, None by default (acts in every experiment, as before); then `observe_jaw_offset`, off by default.
     """
 
     def __init__(
@@ -438,6 +462,7 @@ class ResidualWrapper(gym.Wrapper):
         observe_plan: bool = False,
         observe_tool_offset: bool = False,
         act_in: Sequence[str] | None = None,
+        observe_jaw_offset: bool = False,
     ) -> None:
         super().__init__(env)
         self.deadband = check_deadband(deadband)
@@ -465,10 +490,13 @@ class ResidualWrapper(gym.Wrapper):
         self.path = PathOffsets.for_env(env) if self.accumulate else None
         self.observe_plan = bool(observe_plan)
         self.observe_tool_offset = bool(observe_tool_offset)
+        self.observe_jaw_offset = bool(observe_jaw_offset)
         self.observation_space = residual_observation_space(
-            self.n_action, self.observe_forces, self.accumulate, self.observe_plan, self.observe_tool_offset
+            self.n_action, self.observe_forces, self.accumulate, self.observe_plan, self.observe_tool_offset,
+            self.observe_jaw_offset,
         )
-        self._tool_offset = np.zeros(N_TOOL_OFFSET) if self.observe_tool_offset else None  # reset() measures it
+        n_measured = N_TOOL_OFFSET * self.observe_tool_offset + N_JAW_OFFSET * self.observe_jaw_offset
+        self._measured = np.zeros(n_measured) if n_measured else None  # reset() measures them
         self._base_action = np.zeros(self.n_action, dtype=np.float32)
         self._plan = plan_features(self.scripted_config) if self.observe_plan else None  # reset() sets each episode's
 
@@ -482,7 +510,7 @@ class ResidualWrapper(gym.Wrapper):
         action, _ = self.scripted.predict(scripted_obs, episode_start=[starting], deterministic=True)
         self._base_action = np.clip(action, -1.0, 1.0).astype(np.float32)
         forces = np.array(self.env.unwrapped.grip_forces()) if self.observe_forces else None
-        return residual_observation(obs, self._base_action, forces, offsets, self._plan, self._tool_offset)
+        return residual_observation(obs, self._base_action, forces, offsets, self._plan, self._measured)
 
     def _draw_experiment(self, seed: int | None) -> str | None:
         """This episode's ablation (one of :data:`ABLATIONS`), or None: the configured controller's episode."""
@@ -507,8 +535,7 @@ class ResidualWrapper(gym.Wrapper):
         self.scripted.reset()
         if self.observe_plan:  # the plan is the episode's: it changes only with an ablation draw
             self._plan = plan_features(self.scripted.config)
-        if self.observe_tool_offset:  # after every draw of the reset, so the episode is the one without it
-            self._tool_offset = self.env.unwrapped.measure_tool_offset().best_estimate
+        self._measured = measured_offsets(self.env, self.observe_tool_offset, self.observe_jaw_offset)
         res_obs = self._observe(obs, starting=True)
         self.shaped.reset(self.env.unwrapped)
         experiment = experiment_of(self.scripted.config)
@@ -555,6 +582,7 @@ class ResidualWrapper(gym.Wrapper):
             "observe_plan": self.observe_plan,
             "observe_tool_offset": self.observe_tool_offset,
             "act_in": None if self.act_in is None else list(self.act_in),
+            "observe_jaw_offset": self.observe_jaw_offset,
         }
 
 
@@ -601,6 +629,7 @@ def make_residual_env(
     observe_plan: bool = False,
     observe_tool_offset: bool = False,
     act_in: Sequence[str] | None = None,
+    observe_jaw_offset: bool = False,
     **env_kwargs: Any,
 ) -> ResidualWrapper:
     """Entry point of the registered residual ids: ``gym.make(base_id, **env_kwargs)`` wrapped.
@@ -614,7 +643,7 @@ def make_residual_env(
     env = gym.make(base_id, disable_env_checker=True, **env_kwargs)
     return ResidualWrapper(
         env, alpha, scripted_config, reward, reward_weights, observe_forces, compact_action, ablation_fraction, accumulate,
-        deadband, observe_plan, observe_tool_offset, act_in,
+        deadband, observe_plan, observe_tool_offset, act_in, observe_jaw_offset,
     )
 
 
@@ -654,6 +683,8 @@ __all__ = [
     "ARM_ALPHA",
     "INSERTION_ALPHA",
     "default_alpha",
+    "jaw_offset_index",
+    "measured_offsets",
     "PLAN_FIELDS",
     "plan_features",
     "plan_index",

@@ -19,6 +19,7 @@ from policies.demonstrations import (
     INSERTION_STAGE,
     PSM2_TRANSLATION,
     SeatDeeperWhileScrewing,
+    SlackAndArmOffsets,
     SlackAndToolOffset,
     SlackBackOffAndSeat,
     SlackForWideScrew,
@@ -266,10 +267,61 @@ def test_tool_offset_rule_takes_psm2s_calibration_error_out_of_its_path_in_real_
         run_episode(env, policy, seed=6)
         error = env.unwrapped.sim.arms["psm2"].calibration_offset
         env.close()
-        measured = policy.tool_offset[0]
+        measured = policy.measured[0]
         np.testing.assert_allclose(measured, error, atol=0.05e-3)
         assert np.abs(error).max() > 0.3e-3
         np.testing.assert_allclose(policy.path.flat()[0, 3:], -measured, atol=0.5 * 0.15e-3 + 1e-9)
+
+
+def test_arm_offsets_rule_also_drives_psm1s_path_to_minus_its_measured_error_keeping_the_slack():
+    rule = make_demonstration("slack_and_arm_offsets", SlackAndArmOffsets.MEASURED_ON)
+    tool_rule = make_demonstration("slack_and_tool_offset", SlackAndToolOffset.MEASURED_ON)
+    n, rng = 3000, np.random.default_rng(5)
+    obs = observations(n, seed=5)
+    obs[:, OBS_LAYOUT["shunt_od"][0]] = rng.choice([0.8, 1.4], size=n)
+    forces, plan = rng.uniform(0.0, 0.8, size=(n, 2)), rng.integers(2, size=(n, 2)).astype(float)
+    tool_cm, jaw_cm = rng.normal(size=(n, 3)) * 0.06, rng.normal(size=(n, 3)) * 0.06  # about 0.6 mm per axis
+    offsets = rng.normal(size=(n, 6)) * 0.06  # PSM1's path offset so far, then PSM2's
+    head = obs[:, : OBS_DIM + 14]
+    full = np.concatenate([head, forces, plan, tool_cm, jaw_cm, offsets], axis=1)
+    assert full.shape[1:] == rule.observation_space.shape
+    action, _ = rule.predict(full)
+    assert action.shape == (n, 6)
+    # PSM1 x in the insertion and PSM2: slack_and_tool_offset's, which sees no jaw offset.
+    tool_obs = np.concatenate([head, forces, plan, tool_cm, offsets], axis=1)
+    tool_action = tool_rule.predict(tool_obs)[0]
+    np.testing.assert_array_equal(action[:, 3:], tool_action[:, 1:])
+    push = np.clip((-jaw_cm - offsets[:, :3]) * 0.01 / 0.15e-3, -1.0, 1.0)
+    dilating = obs[:, INSERTION_STAGE - 1] == 1.0
+    np.testing.assert_allclose(action[:, 0], np.where(dilating, push[:, 0], tool_action[:, 0]), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(action[:, 1:3], push[:, 1:], rtol=1e-6, atol=1e-7)  # y, z: in every stage
+    assert 0 < dilating.sum() < n and (tool_action[~dilating, 0] == -1.0).any()  # the slack is kept
+    with pytest.raises(ValueError, match="whole task"):
+        make_demonstration("slack_and_arm_offsets", SlackAndArmOffsets.MEASURED_ON | {"task": "insertion"})
+    with pytest.raises(ValueError, match="observe_jaw_offset=True"):
+        make_demonstration("slack_and_arm_offsets", SlackAndArmOffsets.MEASURED_ON | {"observe_jaw_offset": False})
+    with pytest.raises(ValueError, match="drives PSM1's translation"):
+        SlackAndArmOffsets([0, 7, 8, 9])
+
+
+def test_arm_offsets_rule_takes_psm1s_calibration_error_out_of_its_grasp_in_a_real_trial():
+    """Through avsi-eval's loader: the jaw is measured at the start, PSM1's path is at minus that
+    measurement before PSM1 closes on the rim, and the measurement is PSM1's error within 0.1 mm."""
+    env = gym.make("AVSI/ShuntInsertion-v0", perception="oracle")
+    policy = make_policy("demo:slack_and_arm_offsets", env, "dilation_screw")
+    at_grasp = []
+
+    def on_step(stepped_env):
+        if not at_grasp and stepped_env.unwrapped.sim.psm1_holding:
+            at_grasp.append(policy.path.flat()[0, :3].copy())
+
+    run_episode(env, policy, seed=6, on_step=on_step)
+    error = env.unwrapped.sim.arms["psm1"].calibration_offset
+    env.close()
+    measured_jaw = policy.measured[0, 3:]
+    np.testing.assert_allclose(measured_jaw, error, atol=0.1e-3)
+    assert np.abs(error).max() > 0.3e-3 and at_grasp
+    np.testing.assert_allclose(at_grasp[0], -measured_jaw, atol=0.5 * 0.15e-3 + 1e-9)
 
 
 def test_seating_rule_moves_psm2_inward_only_while_it_screws_a_small_shunt():

@@ -591,7 +591,7 @@ def test_tool_offset_observing_residual_is_the_baseline_at_zero_and_sees_the_mea
     scripted = run_episode(dilation, make_policy("scripted", dilation, "dilation_screw"), seed=SEED)
     policy = make_policy(str(path), dilation, "dilation_screw")
     assert run_episode(dilation, policy, seed=SEED) == scripted
-    np.testing.assert_array_equal(policy.tool_offset[0], tool_cm * 0.01)
+    np.testing.assert_array_equal(policy.measured[0], tool_cm * 0.01)
     from avsi_gym.dvrk.runner import PolicyContext
 
     with pytest.raises(PolicyLoadError, match=r"tool\.zip.*tool offset.*measure_tool_offset"):
@@ -765,13 +765,13 @@ def test_the_shipped_residuals_load_with_their_training_metadata(name):
     if name == "residual":  # PSM1's pull axis and PSM2's translation, on their paths, seeing PSM2's tool offset
         np.testing.assert_array_equal(policy.alpha, np.float32([0.15] + [0.0] * 6 + [0.15] * 3 + [0.0] * 4))
         assert policy.path is not None and policy.read_forces is not None and policy.plan is not None
-        assert policy.measure_tool_offset is not None and policy.deadband == 0.5
+        assert len(policy.trackers) == 1 and policy.deadband == 0.5
         # It acts in the dilation + screw experiment only; the ablations are the scripted controller's.
         assert policy.acting and not load_policy(name, env, experiment_config("no_dilation")).acting
         assert not load_policy(name, env, experiment_config("dilation_only")).acting
     elif name in ("residual_v3", "residual_v2", "residual_v1"):  # PSM1's pull axis, on its path, seeing the grip forces
         np.testing.assert_array_equal(policy.alpha, np.float32([0.15] + [0.0] * 13))
-        assert policy.path is not None and policy.read_forces is not None and policy.measure_tool_offset is None
+        assert policy.path is not None and policy.read_forces is not None and not policy.trackers
         assert policy.deadband == {"residual_v3": 0.5, "residual_v2": 0.1, "residual_v1": 0.0}[name]
         assert (policy.plan is not None) == (name == "residual_v3")  # it sees whether the screw will come
     else:
@@ -780,6 +780,42 @@ def test_the_shipped_residuals_load_with_their_training_metadata(name):
     action, _ = policy.predict(obs, episode_start=[True])
     assert action.shape == (14,) and np.all(np.abs(action) <= 1)
     env.close()
+
+
+def test_jaw_offset_observing_residual_sees_psm1s_measured_error_after_psm2s_and_loads(tmp_path):
+    env = gym.make("AVSI/DilationResidual-v0", observe_tool_offset=True, observe_jaw_offset=True, randomize=True, **ORACLE)
+    assert env.observation_space.shape == (OBS_DIM + 7 + 6,)
+    observations, infos, _ = residual_episode(env, SEED, lambda obs: np.zeros(7, np.float32))
+    base = env.unwrapped
+    base.reset(seed=SEED)  # the wrapper measured right after this reset, PSM2 then PSM1: so does this
+    tool_cm, jaw_cm = base.measure_tool_offset().offset / 0.01, base.measure_jaw_offset().offset / 0.01
+    np.testing.assert_array_equal(observations[0][-6:], np.concatenate([tool_cm, jaw_cm]))
+    np.testing.assert_allclose(jaw_cm * 0.01, base.sim.arms["psm1"].calibration_offset, atol=0.1e-3)
+    assert all(np.array_equal(o[-6:], observations[0][-6:]) for o in observations)
+    plain = gym.make("AVSI/DilationResidual-v0", randomize=True, **ORACLE)
+    p_obs, p_infos, _ = residual_episode(plain, SEED, lambda obs: np.zeros(7, np.float32))
+    for a, b in zip(p_infos, infos, strict=True):  # zero residual: the plain episode
+        np.testing.assert_array_equal(a["total_action"], b["total_action"])
+    config = env.get_wrapper_attr("residual_config")()
+    assert config["observe_jaw_offset"] is True
+    hp = train_residual.load_hyperparams("sac", "AVSI/DilationResidual-v0")
+    hp.algo_kwargs.update(buffer_size=100, policy_kwargs="dict(net_arch=[16])")
+    path = tmp_path / "jaw.zip"
+    train_residual.create_model("sac", env, hp, seed=0).save(path)
+    path.with_suffix(".json").write_text(json.dumps({"algo": "sac", "residual": config}))
+    dilation = gym.make("AVSI/Dilation-v0", randomize=True, **ORACLE)
+    policy = make_policy(str(path), dilation, "dilation_screw")
+    run_episode(dilation, policy, seed=SEED)
+    np.testing.assert_array_equal(policy.measured[0], np.concatenate([tool_cm, jaw_cm]) * 0.01)
+    from avsi_gym.dvrk.runner import PolicyContext
+
+    with pytest.raises(PolicyLoadError, match=r"jaw\.zip.*(tool|jaw) offset.*measure_"):
+        load_policy(path, PolicyContext.for_trial(0.008, 0.04, active_arms=("psm1",)))
+    path.with_suffix(".json").write_text(json.dumps({"algo": "sac", "residual": {**config, "observe_jaw_offset": False}}))
+    with pytest.raises(PolicyLoadError, match=r"jaw\.zip.*observation space"):
+        load_policy(path, dilation)
+    for e in (env, plain, dilation):
+        e.close()
 
 
 def test_a_residual_sees_the_tool_offset_a_noisy_tracker_implies_not_its_raw_measurement():

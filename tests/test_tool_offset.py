@@ -64,6 +64,28 @@ def test_the_camera_measures_psm2s_calibration_error_to_a_twentieth_of_a_millime
     np.testing.assert_array_equal(again, errors[1] + sizes[1])
 
 
+def test_the_camera_measures_psm1s_calibration_error_by_its_jaw_as_it_was_at_the_start():
+    """PSM1's jaw, in the frame the camera took at the start: within 0.1 mm of its error (about
+    0.6 mm per axis), the same in Insertion-v0, whose reset has PSM1 grasp and stretch the rim."""
+    with pytest.raises(RuntimeError, match="reset"):
+        gym.make("AVSI/ShuntInsertion-v0", **ORACLE).unwrapped.measure_jaw_offset()
+    full, insertion = (gym.make(env_id, **ORACLE) for env_id in ("AVSI/ShuntInsertion-v0", "AVSI/Insertion-v0"))
+    errors = []
+    for seed in range(3):
+        estimates = []
+        for env in (full, insertion):
+            env.reset(seed=seed)
+            estimates.append(env.unwrapped.measure_jaw_offset())
+        truth = full.unwrapped.sim.arms["psm1"].calibration_offset
+        assert all(e.found and e.n_points >= MIN_SHUNT_POINTS for e in estimates)
+        assert insertion.unwrapped.sim.psm1_holding  # its jaw is in the rim now, and measured as it was
+        np.testing.assert_array_equal(estimates[0].offset, estimates[1].offset)
+        errors.append(estimates[0].offset - truth)
+    assert np.abs(errors).max() < 0.1e-3
+    for env in (full, insertion):
+        env.close()
+
+
 def test_without_noise_the_arm_is_where_it_believes_and_the_measurement_is_zero():
     env = gym.make("AVSI/ShuntInsertion-v0", perception="oracle", noise=False)
     env.reset(seed=0)
@@ -80,6 +102,7 @@ def test_measuring_leaves_the_episode_as_it_was(env):
         obs, _ = env.reset(seed=4)
         if measure:
             env.unwrapped.measure_tool_offset()
+            env.unwrapped.measure_jaw_offset()
         policy = ScriptedPolicy.for_env(env)
         observations = [obs]
         for k in range(60):

@@ -6,6 +6,7 @@ episode starts and when it ends; see their modules for the full docstrings.
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
 from dataclasses import asdict, replace
@@ -31,7 +32,16 @@ from avsi_gym.outcome import shunt_enclosure
 from avsi_gym.perception.frames import RGBDFrame
 from avsi_gym.perception.oracle import OraclePerception, RimEstimate, observe_points
 from avsi_gym.perception.render import ROI_CAMERA, capture, depth_edges, structured_light_depth
-from avsi_gym.perception.tool import ToolOffsetEstimate, estimate_tool_offset, render_shunt, shrink_toward_prior
+from avsi_gym.perception.tool import (
+    JAW_CAMERA,
+    TOOL_CAMERA,
+    ToolOffsetEstimate,
+    estimate_tool_offset,
+    jaw_geoms,
+    render_tool,
+    shrink_toward_prior,
+    shunt_geoms,
+)
 from avsi_gym.scene.builder import camera_pose, vessel_frame
 from avsi_gym.scene.spec import DEG, MM, NoiseSpec, SceneSpec
 from avsi_gym.scene.vessel import RimIrregularity
@@ -157,6 +167,7 @@ class AVSIEnv(gym.Env):
         errors = self._sample_errors(rng)
         self.sim = AVSISim(self.scene, **errors)
         self._settle(SETTLE_S)
+        self._start_data = copy.copy(self.sim.data)  # the scene as the camera sees it at the start (measure_jaw_offset)
         self.estimate: RimEstimate = self._perceive(rng)
         self.t_start = self.sim.time
         self.stage = "insertion" if self.task == "insertion" else "dilation"
@@ -222,17 +233,35 @@ class AVSIEnv(gym.Env):
         """
         if self.sim is None:
             raise RuntimeError("call reset() before measure_tool_offset()")
+        return self._measure_arm_offset("psm2", TOOL_CAMERA, shunt_geoms(self.sim.model), self.sim.data, rng)
+
+    def measure_jaw_offset(self, rng: np.random.Generator | None = None) -> ToolOffsetEstimate:
+        """PSM1's calibration error (``p_actual - p_believed``, world, m) as the camera saw it at the start.
+
+        As :meth:`measure_tool_offset`, by PSM1's jaw (fingers and wrist block) in ``jaw_cam``
+        (the paper's camera cropped around the jaw at PSM1's start), in the scene as it was at
+        the episode's start (after the settle, before any arm moved): a camera frame taken then.
+        So it can be called at any time, in ``Insertion-v0`` too, whose reset has PSM1 grasp
+        the rim. ``tool_tracker_error_mm`` applies to it as to the shunt's.
+        """
+        if self.sim is None:
+            raise RuntimeError("call reset() before measure_jaw_offset()")
+        return self._measure_arm_offset("psm1", JAW_CAMERA, jaw_geoms(self.sim.model), self._start_data, rng)
+
+    def _measure_arm_offset(self, arm: str, camera: str, geoms: np.ndarray, data: mujoco.MjData,
+                            rng: np.random.Generator | None) -> ToolOffsetEstimate:  # fmt: skip
+        """Render-and-compare of ``geoms`` (``arm``'s tool) in ``camera``, in the scene ``data``."""
         rng = self.np_random if rng is None else rng
         px = self.scene.camera.roi_px
         renderer = self._get_renderer(ROI_CAMERA, px, px)  # the rim frames' renderer: same size, other camera
         model = self.sim.model
-        seen = render_shunt(renderer, model, self.sim.data)
+        seen = render_tool(renderer, model, data, camera, geoms)
         depth = structured_light_depth(seen.depth, rng, self.noise.depth_sigma) if self.noise.enabled else seen.depth
-        # Where PSM2 reports the tip, less where it is: the shift that shows the scene as PSM2 believes it.
-        to_believed = self.sim.tip_pose("psm2")[:3, 3] - self.sim.tip_pose_actual("psm2")[:3, 3]
+        # Where the arm reports the tip, less where it is: the shift that shows the scene as it believes it.
+        to_believed = self.sim.tip_pose(arm)[:3, 3] - self.sim.tip_pose_actual(arm)[:3, 3]
 
         def expected_at(offset: np.ndarray) -> np.ndarray:
-            view = render_shunt(renderer, model, self.sim.data_with_shunt_arm_moved(to_believed + offset))
+            view = render_tool(renderer, model, self.sim.data_with_arm_moved(arm, to_believed + offset, data), camera, geoms)
             # The model's render loses the pixels the camera loses at edges, so the clouds compare like with like.
             return view.cloud(np.where(depth_edges(view.depth), 0.0, view.depth) if self.noise.enabled else None)
 

@@ -1,4 +1,4 @@
-"""Where the shunt is, as the camera sees it: PSM2's calibration error, measured.
+"""Where the tools are, as the camera sees them: the arms' calibration errors, measured.
 
 The paper trusts PSM2's kinematics for where the shunt is. A cable-driven arm is off by
 about a millimetre even after calibration (``NoiseSpec.calibration_sigma``), and in this
@@ -6,9 +6,11 @@ simulator that error is behind most of the failures that remain at 14 mm (README
 "Residual RL"). This module measures it the way a vision-guided robot would, by
 render-and-compare: the camera's depth points of the shunt are compared with the points
 the same camera would see of the shunt's model placed where PSM2 reports it, and the
-model is moved until the two clouds' centroids agree. Everything is in the world frame.
+model is moved until the two clouds' centroids agree. PSM1's error is measured the same way by
+its jaw (fingers and wrist block), in the camera's view at the episode's start, before it grasps.
+Everything is in the world frame.
 
-The shunt's pixels come from the renderer's segmentation: on a real robot a shunt detector
+The tools' pixels come from the renderer's segmentation: on a real robot a shunt and jaw detector
 (trained as the paper's rim network was) would give them, and clear PVC gives a structured-
 light camera far worse depth than this simulator's independent per-pixel noise. So the
 estimate here is close to exact; treat any gain built on it as an upper bound of what a
@@ -27,7 +29,9 @@ from avsi_gym.camera import camera_extrinsics, camera_intrinsics, depth_and_segm
 from avsi_gym.perception.deproject import cam_to_world, deproject
 
 TOOL_CAMERA = "tool_cam"
-"""The crop of the paper's camera around the shunt at PSM2's start (``scene.builder.tool_camera_pose``)."""
+"""The crop of the paper's camera around the shunt at PSM2's start (``scene.builder.crop_camera_pose``)."""
+JAW_CAMERA = "jaw_cam"
+"""The crop of the paper's camera around PSM1's jaw at its start."""
 MIN_SHUNT_POINTS = 200
 """Fewer shunt points than this with a depth: the shunt is not seen well enough to measure."""
 REFINE_ITERATIONS = 3
@@ -37,12 +41,12 @@ change of the visible surface with the offset."""
 
 @dataclass(frozen=True)
 class ToolOffsetEstimate:
-    """PSM2's calibration error as the camera measures it."""
+    """An arm's calibration error as the camera measures it (PSM2's by its shunt, PSM1's by its jaw)."""
 
     offset: np.ndarray
-    """``p_seen - p_believed`` of the shunt, world frame, m (0 when not found)."""
+    """``p_seen - p_believed`` of the tool, world frame, m (0 when not found)."""
     n_points: int
-    """Shunt pixels with a depth in the camera's frame."""
+    """The tool's pixels with a depth in the camera's frame."""
     found: bool
     expected: np.ndarray | None = None
     """The calibration error to expect given ``offset`` from a tracker that errs
@@ -60,30 +64,45 @@ _WITHOUT_FLEXES.flexgroup[:] = 0
 
 
 @dataclass(frozen=True)
-class ShuntView:
-    """One depth capture of a camera and the pixels where it sees the shunt."""
+class ToolView:
+    """One depth capture of a camera and the pixels where it sees the tool measured."""
 
     depth: np.ndarray  # (H, W) float32, metres along the optical axis
-    shunt: np.ndarray  # (H, W) bool
+    pixels: np.ndarray  # (H, W) bool: the shunt's, or the jaw's
     K: np.ndarray
     T_world_cam: np.ndarray  # OpenCV axes
 
     def cloud(self, depth: np.ndarray | None = None) -> np.ndarray:
-        """World points (N, 3) of the shunt's pixels that have a depth (in ``depth``, default this view's)."""
+        """World points (N, 3) of the tool's pixels that have a depth (in ``depth``, default this view's)."""
         depth = self.depth if depth is None else depth
-        return cam_to_world(deproject(self.shunt, depth, self.K), self.T_world_cam)
+        return cam_to_world(deproject(self.pixels, depth, self.K), self.T_world_cam)
 
 
-def render_shunt(renderer: mujoco.Renderer, model: mujoco.MjModel, data: mujoco.MjData, camera: str = TOOL_CAMERA) -> ShuntView:
-    """Depth and the shunt's pixels of ``camera`` (two render passes, no colour).
+def shunt_geoms(model: mujoco.MjModel) -> np.ndarray:
+    """The geom ids of the shunt (what :data:`TOOL_CAMERA` measures PSM2 by)."""
+    return np.array([model.geom(SHUNT_GEOM).id])
 
-    The vessel (a flex) is left out: it is far from the shunt at PSM2's start, and building
-    its thousands of triangles for the scene would take most of the time."""
+
+def jaw_geoms(model: mujoco.MjModel, arm: str = "psm1") -> np.ndarray:
+    """The geom ids of ``arm``'s jaw: its two fingers and the wrist block they hinge on (what
+    :data:`JAW_CAMERA` measures PSM1 by). The shaft is left out: the crop cuts it, so its
+    visible part would move less than the arm does."""
+    bodies = {model.body(f"{arm}_finger_{side}").id for side in "ab"}
+    fingers = [g for g in range(model.ngeom) if int(model.geom_bodyid[g]) in bodies]
+    return np.array(sorted([*fingers, model.geom(f"{arm}_wrist").id]))
+
+
+def render_tool(renderer: mujoco.Renderer, model: mujoco.MjModel, data: mujoco.MjData, camera: str,
+                geoms: np.ndarray) -> ToolView:  # fmt: skip
+    """Depth and the pixels of ``geoms`` (ids) in ``camera`` (two render passes, no colour).
+
+    The vessel (a flex) is left out: it is far from the shunt and from PSM1's jaw at their
+    starts, and building its thousands of triangles for the scene would take most of the time."""
     renderer.update_scene(data, camera=camera, scene_option=_WITHOUT_FLEXES)
     depth, seg = depth_and_segmentation(renderer)
-    shunt = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & (seg[..., 0] == model.geom(SHUNT_GEOM).id)
+    pixels = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & np.isin(seg[..., 0], geoms)
     h, w = depth.shape
-    return ShuntView(depth, shunt, camera_intrinsics(model, camera, w, h), camera_extrinsics(data, camera))
+    return ToolView(depth, pixels, camera_intrinsics(model, camera, w, h), camera_extrinsics(data, camera))
 
 
 def estimate_tool_offset(

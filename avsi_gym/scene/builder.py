@@ -29,6 +29,8 @@ from avsi_gym.scene.vessel import RimIrregularity, VesselMesh, build_vessel_mesh
 JAW_CENTRE_TO_TIPS = 3.0e-3
 """The tip frame sits at the jaw's grasp centre, this far above the finger tips."""
 FINGER_LENGTH = 8.0e-3
+JAW_TOP = 9.0e-3
+"""The top of the wrist block above the tip frame, m (the jaw and wrist span -3 to +9 mm)."""
 CONTACT_SOLREF = "-2e7 -1e4"
 """Direct (stiffness, damping) per unit mass for the vessel wall's contacts, the grasp and the
 shunt weld: the wall's vertices weigh milligrams, and a softer law let the shunt sink 1.6 mm
@@ -91,21 +93,34 @@ def shunt_start_centre(spec: SceneSpec) -> np.ndarray:
     return np.asarray(spec.psm2.start_position) + np.array([0.0, 0.0, sh.grip_offset - 0.5 * sh.length])
 
 
-def tool_camera_pose(spec: SceneSpec) -> tuple[np.ndarray, np.ndarray]:
-    """(p_world_cam, R_world_cam) of ``tool_cam``: the paper's camera turned toward the shunt
-    held at PSM2's start (a crop of the same sensor; MuJoCo cameras look along -z)."""
+def jaw_start_centre(spec: SceneSpec) -> np.ndarray:
+    """The middle of PSM1's open jaw and wrist (finger tips to wrist top), world frame, m, with
+    PSM1 at its start position."""
+    return np.asarray(spec.psm1.start_position) + np.array([0.0, 0.0, 0.5 * (JAW_TOP - JAW_CENTRE_TO_TIPS)])
+
+
+def crop_camera_pose(spec: SceneSpec, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(p_world_cam, R_world_cam) of a crop of the paper's camera turned toward ``target``
+    (world, m): ``tool_cam`` (the shunt at PSM2's start) and ``jaw_cam`` (PSM1's jaw at its
+    start). A crop of the same sensor; MuJoCo cameras look along -z."""
     cam_pos, _ = camera_pose(spec)
-    back = cam_pos - shunt_start_centre(spec)
+    back = cam_pos - np.asarray(target, dtype=float)
     back /= np.linalg.norm(back)
     x_axis = np.cross([0.0, 0.0, 1.0], back)  # horizontal, like the paper camera's x
     x_axis /= np.linalg.norm(x_axis)
     return cam_pos, np.stack([x_axis, np.cross(back, x_axis), back], axis=1)
 
 
-def tool_camera_fovy_deg(spec: SceneSpec) -> float:
-    """Field of view of ``tool_cam``: a square of ``CameraSpec.roi_size`` at the shunt's distance."""
-    distance = np.linalg.norm(camera_pose(spec)[0] - shunt_start_centre(spec))
+def crop_camera_fovy_deg(spec: SceneSpec, target: np.ndarray) -> float:
+    """Field of view of a crop camera: a square of ``CameraSpec.roi_size`` at ``target``'s distance."""
+    distance = np.linalg.norm(camera_pose(spec)[0] - np.asarray(target, dtype=float))
     return math.degrees(2.0 * math.atan(0.5 * spec.camera.roi_size / distance))
+
+
+def _crop_camera_xml(name: str, spec: SceneSpec, target: np.ndarray) -> str:
+    cam_pos, R = crop_camera_pose(spec, target)
+    fovy = crop_camera_fovy_deg(spec, target)
+    return f'<camera name="{name}" pos="{_fmt(cam_pos)}" xyaxes="{_fmt(R[:, 0])} {_fmt(R[:, 1])}" fovy="{fovy:.6g}"/>'
 
 
 def _arm_xml(arm: ArmSpec) -> str:
@@ -137,7 +152,7 @@ def _arm_xml(arm: ArmSpec) -> str:
         <site name="{name}_tip" size="0.0008" rgba="1 0 0 1" group="4"/>
         <geom type="capsule" fromto="0 0 0.009 0 0 0.09" size="0.0028" rgba="0.25 0.25 0.28 1"
               contype="0" conaffinity="0" group="1"/>
-        <geom type="box" size="0.0015 0.0015 0.002" pos="0 0 0.007" rgba="{rgba}" contype="0" conaffinity="0" group="1"/>
+        <geom name="{name}_wrist" type="box" size="0.0015 0.0015 0.002" pos="0 0 {JAW_TOP - 0.002:.6g}" rgba="{rgba}" {contact} group="1"/>
         {"".join(fingers)}
       </body>
     </body>"""
@@ -303,7 +318,6 @@ def build_mjcf(spec: SceneSpec, irregularity: RimIrregularity | None = None) -> 
     mesh = build_vessel_mesh(spec.vessel, irregularity)
     vessel_bodies, flex, body_of = _vessel_bodies_xml(spec, mesh)
     cam_pos, cam_R = camera_pose(spec)
-    _, tool_R = tool_camera_pose(spec)
     cam = spec.camera
     grasp_eqs = []
     for k in range(mesh.rim_ring, mesh.rim_ring - GRASP_RINGS, -1):
@@ -347,7 +361,8 @@ def build_mjcf(spec: SceneSpec, irregularity: RimIrregularity | None = None) -> 
     <geom name="table" type="plane" size="0.3 0.3 0.01" material="table" contype="1" conaffinity="1"/>
     <camera name="paper_cam" pos="{_fmt(cam_pos)}" xyaxes="{_fmt(cam_R[:, 0])} {_fmt(cam_R[:, 1])}" fovy="{cam.fovy:g}"/>
     <camera name="rim_cam" pos="{_fmt(cam_pos)}" xyaxes="{_fmt(cam_R[:, 0])} {_fmt(cam_R[:, 1])}" fovy="{cam.roi_fovy_deg:.6g}"/>
-    <camera name="tool_cam" pos="{_fmt(cam_pos)}" xyaxes="{_fmt(tool_R[:, 0])} {_fmt(tool_R[:, 1])}" fovy="{tool_camera_fovy_deg(spec):.6g}"/>
+    {_crop_camera_xml("tool_cam", spec, shunt_start_centre(spec))}
+    {_crop_camera_xml("jaw_cam", spec, jaw_start_centre(spec))}
     {vessel_bodies}
     {_arm_xml(spec.psm1)}
     {_arm_xml(spec.psm2)}
