@@ -16,6 +16,7 @@ failed trials' indices.
 | ``zero_psm1`` | PSM1 (the rim arm) | the scripted controller |
 | ``slack_zero_psm2`` | PSM2 | ``demo:slack_for_wide_screw`` (``residual_v3``'s rule) |
 | ``residual_zero_psm1`` | PSM1 | the shipped ``residual`` (which measures PSM2's error itself) |
+| ``residual_psm1_at_insertion`` | PSM1, from the insertion's start only (it then moves by minus its error, as an insertion-stage residual could) | the shipped ``residual`` |
 """
 
 from __future__ import annotations
@@ -27,8 +28,11 @@ from dev_trials import print_outcome_counts
 
 VARIANTS: dict[str, tuple[str, ...]] = {
     "zero_psm2": ("psm2",), "zero_psm1": ("psm1",), "slack_zero_psm2": ("psm2",), "residual_zero_psm1": ("psm1",),
+    "residual_psm1_at_insertion": (),
 }
-"""The variants of the module docstring's table -> the arms whose calibration error is set to 0."""
+"""The variants of the module docstring's table -> the arms whose calibration error is set to 0 at the start."""
+AT_INSERTION: dict[str, str] = {"residual_psm1_at_insertion": "psm1"}
+"""Variants -> the arm whose calibration error is set to 0 when the insertion stage starts."""
 POLICIES: dict[str, str] = {"slack": "demo:slack_for_wide_screw", "residual": "residual"}
 """A variant's name prefix -> the policy it runs (otherwise the scripted controller)."""
 
@@ -53,6 +57,8 @@ def run_one(variant: str, cell_key: str, seed: int) -> dict:
         return errors
 
     env.unwrapped._sample_errors = with_exact_arms
+    if variant in AT_INSERTION:
+        _exact_from_the_insertion(env.unwrapped, AT_INSERTION[variant])
     name = next((policy for prefix, policy in POLICIES.items() if variant.startswith(prefix)), "scripted")
     policy = load_policy(name, env, experiment_config(experiment))
     try:
@@ -60,6 +66,20 @@ def run_one(variant: str, cell_key: str, seed: int) -> dict:
     finally:
         env.close()
     return {"ok": bool(info["is_success"]), "mode": info["failure_mode"]}
+
+
+def _exact_from_the_insertion(base, arm: str) -> None:
+    """Set ``arm``'s calibration error to 0 on the step the insertion stage starts: the arm then
+    runs to where it believes it is, moving by minus the error (within its tracking limit)."""
+    update_stage = base._update_stage
+
+    def update_and_calibrate() -> None:
+        before = base.stage
+        update_stage()
+        if before == "dilation" and base.stage == "insertion":
+            base.sim.arms[arm].calibration_offset = np.zeros(3)
+
+    base._update_stage = update_and_calibrate
 
 
 def main() -> None:
