@@ -161,8 +161,8 @@ def run_perception(model: str, frames: int, seed: int) -> dict[str, Any]:
     pipeline = RimPerception(load_segmenter(model), rim_thickness=PAINTED_RIM_THICKNESS)
     env = make_env(Cell("dilation_screw", 0.0, 14.0), perception="oracle")
     timings: dict[str, list[float]] = {"render": [], "segmentation": [], "deprojection": [], "ransac": [], "total": [],
-                                       "tool_offset": []}  # fmt: skip
-    found, tool_errors = 0, []
+                                       "tool_offset": [], "jaw_offset": []}  # fmt: skip
+    found, errors = 0, {"tool_offset": [], "jaw_offset": []}
     try:
         for i in range(frames + 1):  # frame 0 warms up the renderer and the network
             env.reset(seed=seed + i)
@@ -171,13 +171,17 @@ def run_perception(model: str, frames: int, seed: int) -> dict[str, Any]:
             frame = base.perception_frame()
             render_s = time.perf_counter() - start
             result = pipeline.run(frame, base.sim.holder_points(), np.random.default_rng(i))
-            start = time.perf_counter()
-            tool = base.measure_tool_offset(np.random.default_rng(i))
-            tool_s = time.perf_counter() - start
+            measured = {}
+            for key, measure, arm in (("tool_offset", base.measure_tool_offset, "psm2"),
+                                      ("jaw_offset", base.measure_jaw_offset, "psm1")):  # fmt: skip
+                start = time.perf_counter()
+                estimate = measure(np.random.default_rng(i))
+                measured[key] = (time.perf_counter() - start, estimate.offset - base.sim.arms[arm].calibration_offset)
             if i == 0:
                 continue
-            timings["tool_offset"].append(tool_s)
-            tool_errors.append(float(np.abs(tool.offset - base.sim.arms["psm2"].calibration_offset).max()))
+            for key, (seconds, error) in measured.items():
+                timings[key].append(seconds)
+                errors[key].append(float(np.abs(error).max()))
             found += result.estimate.found
             timings["render"].append(render_s)
             for key in ("segmentation", "deprojection", "ransac", "total"):
@@ -196,9 +200,11 @@ def run_perception(model: str, frames: int, seed: int) -> dict[str, Any]:
         "aim_total_ms": PERCEPTION_AIM_MS,
         "meets_aim": 1e3 * statistics.median(timings["total"]) <= PERCEPTION_AIM_MS,
         "rim_found": found,
-        "tool_offset_max_error_mm": 1e3 * max(tool_errors),
-        "note": "render is the simulator's capture, not part of the pipeline's total; tool_offset is "
-                "AVSIEnv.measure_tool_offset (PSM2's calibration error, render-and-compare), not part of it either",
+        "tool_offset_max_error_mm": 1e3 * max(errors["tool_offset"]),
+        "jaw_offset_max_error_mm": 1e3 * max(errors["jaw_offset"]),
+        "note": "render is the simulator's capture, not part of the pipeline's total; tool_offset and jaw_offset are "
+                "AVSIEnv.measure_tool_offset and measure_jaw_offset (PSM2's and PSM1's calibration errors, "
+                "render-and-compare), not part of it either",
         "machine": machine_info(),
     }
 
@@ -211,6 +217,8 @@ def format_perception(report: dict[str, Any]) -> str:
     rows.append(f"aim: total <= {report['aim_total_ms']:g} ms: {verdict}; rim found in {report['rim_found']}/{report['frames']}")
     rows.append(f"tool offset (PSM2's calibration error, once per episode; not in the total): "
                 f"largest error {report['tool_offset_max_error_mm']:.3f} mm over the {report['frames']} frames")
+    rows.append(f"jaw offset (PSM1's, once per episode; not in the total): "
+                f"largest error {report['jaw_offset_max_error_mm']:.3f} mm")
     return "\n".join(rows)
 
 

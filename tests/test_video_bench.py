@@ -59,14 +59,16 @@ def test_bench_sim_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert report["machine"]["cpu_count"] >= 1
 
 
-def test_bench_perception_times_the_pipeline_and_the_tool_offset(capsys: pytest.CaptureFixture[str]) -> None:
+def test_bench_perception_times_the_pipeline_and_both_arms_offsets(capsys: pytest.CaptureFixture[str]) -> None:
     from eval import bench
 
     assert bench.main(["perception", "--json", "--frames", "2"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["frames"] == 2 and report["rim_found"] == 2
-    assert set(report["median_ms"]) == {"render", "segmentation", "deprojection", "ransac", "total", "tool_offset"}
+    assert set(report["median_ms"]) == {"render", "segmentation", "deprojection", "ransac", "total", "tool_offset", "jaw_offset"}
     assert all(ms > 0 for ms in report["median_ms"].values())
     assert report["tool_offset_max_error_mm"] < 0.05  # the simulator's camera: near exact (README)
+    assert report["jaw_offset_max_error_mm"] < 0.1
     assert bench.main(["perception", "--frames", "1"]) == 0
-    assert "tool offset" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "tool offset" in out and "jaw offset" in out

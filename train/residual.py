@@ -61,6 +61,7 @@ import gymnasium as gym
 import numpy as np
 import yaml
 from stable_baselines3.common.callbacks import BaseCallback
+from tqdm import tqdm
 
 HYPERPARAMS_DIR = Path(__file__).with_name("hyperparams")
 ALGOS = ("sac", "td3", "ppo")
@@ -219,10 +220,12 @@ class ZeroResidualInit(BaseCallback):
         return True
 
 
-def collect_warmup(model, env, n_steps: int, demo=None, demo_fraction: float = 0.0, seed: int = 0) -> dict[str, Any]:
+def collect_warmup(model, env, n_steps: int, demo=None, demo_fraction: float = 0.0, seed: int = 0,
+                   progress: bool = False) -> dict[str, Any]:  # fmt: skip
     """Put ``n_steps`` warm-up transitions in the replay buffer: the scripted baseline's
     (residual 0), or, for a share ``demo_fraction`` of the episodes (drawn per episode
     from ``seed``), those of the demonstration ``demo`` (see ``policies.demonstrations``).
+    ``progress``: a tqdm bar over the steps (a whole-task warm-up takes minutes).
 
     Returns ``steps`` (collected), ``demo_episodes``, ``episodes`` and ``observations``
     (every warm-up observation, rows), which :func:`pretrain_actor` labels with ``demo``.
@@ -232,6 +235,7 @@ def collect_warmup(model, env, n_steps: int, demo=None, demo_fraction: float = 0
     zero = np.zeros((env.num_envs, *env.action_space.shape), dtype=np.float32)
     by_demo = rng.uniform(size=env.num_envs) < demo_fraction if demo is not None else np.zeros(env.num_envs, bool)
     observations, collected, episodes, demo_episodes = [], 0, 0, 0
+    bar = tqdm(total=n_steps, unit="step", desc="warm-up", dynamic_ncols=True, disable=not progress)
     while collected < n_steps:
         action = zero.copy()
         if by_demo.any():
@@ -250,6 +254,8 @@ def collect_warmup(model, env, n_steps: int, demo=None, demo_fraction: float = 0
             by_demo[dones] = rng.uniform(size=int(dones.sum())) < demo_fraction
         obs = next_obs
         collected += env.num_envs
+        bar.update(env.num_envs)
+    bar.close()
     return {"steps": collected, "episodes": episodes, "demo_episodes": demo_episodes,
             "observations": np.concatenate(observations) if observations else np.zeros((0, *env.observation_space.shape))}  # fmt: skip
 
@@ -507,8 +513,6 @@ class ProgressBar(BaseCallback):
         self.bar = None
 
     def _on_training_start(self) -> None:
-        from tqdm import tqdm
-
         self.bar = tqdm(total=self.total, initial=self.model.num_timesteps, unit="step", desc="residual", dynamic_ncols=True)
 
     def _on_step(self) -> bool:
@@ -519,8 +523,6 @@ class ProgressBar(BaseCallback):
         self.bar.close()
 
     def write(self, text: str) -> None:
-        from tqdm import tqdm
-
         tqdm.write(text)
 
 
@@ -687,7 +689,8 @@ def prepare(args: argparse.Namespace, argv: Sequence[str]) -> tuple[Run, dict[st
     return run, config
 
 
-def start_model(args: argparse.Namespace, run: Run, config: dict[str, Any], hp: Hyperparams, env, logger, say):
+def start_model(args: argparse.Namespace, run: Run, config: dict[str, Any], hp: Hyperparams, env, logger, say,
+                progress: bool = False):  # fmt: skip
     """A new model after its warm-up, or the resumed one with its replay buffer."""
     algo = config["algo"]
     if args.resume is not None:
@@ -705,7 +708,7 @@ def start_model(args: argparse.Namespace, run: Run, config: dict[str, Any], hp: 
         # At most half of a (short) run, so that some learning happens in it.
         n_warm = min(int(hp.algo_kwargs.get("learning_starts", 0)), config["timesteps"] // 2)
         start = time.perf_counter()
-        warm = collect_warmup(model, env, n_warm, demo, float(hp.avsi["demo_fraction"]), config["seed"])
+        warm = collect_warmup(model, env, n_warm, demo, float(hp.avsi["demo_fraction"]), config["seed"], progress)
         model.num_timesteps = warm["steps"]
         model.learning_starts = model.num_timesteps  # SB3's own (random-action) warm-up is done
         if demo is not None:
@@ -808,7 +811,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     model = history = None
     previous_sigterm = signal.signal(signal.SIGTERM, _stop_on_sigterm)
     try:
-        model = start_model(args, run, config, hp, env, logger, print)
+        model = start_model(args, run, config, hp, env, logger, print, progress=not args.no_progress)
         history = start_history(run, config, evaluator, print)
         train(model, run, config, hp, evaluator, history, progress=not args.no_progress)
         return 0

@@ -62,5 +62,5 @@ CONSTRUCTOR_TABLE = """
 | `control_dt`       | 0.04       | seconds per `step` (physics runs at 4 ms) |
 | `time_limit_s`     | per env    | simulated seconds before truncation |
 | `scene`            | None       | a full `avsi_gym.scene.SceneSpec` to start from |
-| `tool_tracker_error_mm` | 0.0   | with `noise`: per-axis standard deviation of the error added to each `measure_tool_offset()` (a real shunt tracker's; 0: the simulator's own, within about 0.02 mm); its `expected` shrinks the measurement by what that error implies |
+| `tool_tracker_error_mm` | 0.0   | with `noise`: per-axis standard deviation of the error added to each `measure_tool_offset()` and `measure_jaw_offset()` (a real tool tracker's; 0: the simulator's own, within about 0.02 mm); its `expected` shrinks the measurement by what that error implies |
 """
