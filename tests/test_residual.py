@@ -16,6 +16,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+import yaml
 
 import avsi_gym
 from avsi_gym.envs.observation import OBS_DIM, OBS_LAYOUT
@@ -748,8 +749,9 @@ def test_hyperparameter_files_build_models_for_every_residual_id(algo):
 
 @pytest.mark.parametrize("path", sorted((train_residual.HYPERPARAMS_DIR / "experiments").glob("*.yml")), ids=lambda p: p.stem)
 def test_recorded_experiment_hyperparameters_build_their_env_and_model(path):
-    hp = train_residual.load_hyperparams("sac", "AVSI/InsertionResidual-v0", path)
-    env = gym.make("AVSI/InsertionResidual-v0", **hp.env_kwargs)
+    env_id = next(key for key in yaml.safe_load(path.read_text()) if key.startswith("AVSI/"))
+    hp = train_residual.load_hyperparams("sac", env_id, path)
+    env = gym.make(env_id, **hp.env_kwargs)
     assert env.unwrapped.grid_fraction == hp.env_kwargs.get("grid_fraction", 0.0)
     hp.algo_kwargs["buffer_size"] = 100
     model = train_residual.create_model("sac", env, hp, seed=0)
