@@ -229,13 +229,20 @@ def test_psm2_rule_moves_psm2_in_a_real_14mm_trial_and_leaves_8mm_ones_alone():
             assert psm2_offset[2] == pytest.approx(-2.0e-3, abs=0.31e-3)  # within one step (7.5 mm/s * 0.04 s)
 
 
+def sized_observations_with_forces_and_plan(n: int, seed: int):
+    """:func:`observations` with 8 or 14 mm shunts; random grip forces (10 N units) and plans; the generator."""
+    rng = np.random.default_rng(seed)
+    obs = observations(n, seed=seed)
+    obs[:, OBS_LAYOUT["shunt_od"][0]] = rng.choice([0.8, 1.4], size=n)
+    forces, plan = rng.uniform(0.0, 0.8, size=(n, 2)), rng.integers(2, size=(n, 2)).astype(float)
+    return obs, forces, plan, rng
+
+
 def test_tool_offset_rule_drives_psm2s_path_to_minus_the_measured_offset_in_the_insertion():
     rule = make_demonstration("slack_and_tool_offset", SlackAndToolOffset.MEASURED_ON)
     screw_rule = make_demonstration("slack_for_wide_screw", SlackForWideScrew.MEASURED_ON)
-    n, rng = 3000, np.random.default_rng(4)
-    obs = observations(n, seed=4)
-    obs[:, OBS_LAYOUT["shunt_od"][0]] = rng.choice([0.8, 1.4], size=n)
-    forces, plan = rng.uniform(0.0, 0.8, size=(n, 2)), rng.integers(2, size=(n, 2)).astype(float)
+    n = 3000
+    obs, forces, plan, rng = sized_observations_with_forces_and_plan(n, seed=4)
     tool_cm = rng.normal(size=(n, 3)) * 0.06  # PSM2's measured error: about 0.6 mm per axis
     obs[:, -3:] = rng.normal(size=(n, 3)) * 0.06  # its path offset so far
     full = np.concatenate([obs[:, : OBS_DIM + 14], forces, plan, tool_cm, obs[:, OBS_DIM + 14 :]], axis=1)
@@ -276,10 +283,8 @@ def test_tool_offset_rule_takes_psm2s_calibration_error_out_of_its_path_in_real_
 def test_arm_offsets_rule_also_drives_psm1s_path_to_minus_its_measured_error_keeping_the_slack():
     rule = make_demonstration("slack_and_arm_offsets", SlackAndArmOffsets.MEASURED_ON)
     tool_rule = make_demonstration("slack_and_tool_offset", SlackAndToolOffset.MEASURED_ON)
-    n, rng = 3000, np.random.default_rng(5)
-    obs = observations(n, seed=5)
-    obs[:, OBS_LAYOUT["shunt_od"][0]] = rng.choice([0.8, 1.4], size=n)
-    forces, plan = rng.uniform(0.0, 0.8, size=(n, 2)), rng.integers(2, size=(n, 2)).astype(float)
+    n = 3000
+    obs, forces, plan, rng = sized_observations_with_forces_and_plan(n, seed=5)
     tool_cm, jaw_cm = rng.normal(size=(n, 3)) * 0.06, rng.normal(size=(n, 3)) * 0.06  # about 0.6 mm per axis
     offsets = rng.normal(size=(n, 6)) * 0.06  # PSM1's path offset so far, then PSM2's
     head = obs[:, : OBS_DIM + 14]
