@@ -56,19 +56,22 @@ from policies.residual import (
 from policies.scripted import ScriptedConfig, ScriptedPolicy, episode_starts
 
 SHIPPED_MODELS: dict[str, Path] = {
-    "residual": Path(__file__).with_name("weights") / "residual_tool_sac.zip",
+    "residual": Path(__file__).with_name("weights") / "residual_arm_sac.zip",
+    "residual_v4": Path(__file__).with_name("weights") / "residual_tool_sac.zip",
     "residual_v3": Path(__file__).with_name("weights") / "residual_screw_sac.zip",
     "residual_v2": Path(__file__).with_name("weights") / "residual_wide_sac.zip",
     "residual_v1": Path(__file__).with_name("weights") / "residual_slack_sac.zip",
     "residual_v0": Path(__file__).with_name("weights") / "residual_insertion_sac.zip",
 }
 """Names of the models shipped with the package -> their files: ``residual``, SAC's actor cloned
-from ``policies.demonstrations``' rule ``slack_and_tool_offset`` (the slack for a wide shunt's screw
-on PSM1's path, and PSM2's path moved by minus its calibration error as the simulator's camera
-measures it, ``observe_tool_offset``; README "Residual RL"); it needs the simulator, so on a dVRK
-use ``residual_v3``, the previous release's, cloned from ``slack_for_wide_screw`` (PSM1's path, the
-controller's plan observed); ``residual_v2``, cloned from the rule for wide shunts without the plan
-(``slack_for_wide_shunts``, a deadband of 0.1); ``residual_v1``, cloned from the ungated rule
+from ``policies.demonstrations``' rule ``slack_and_arm_offsets`` on the whole task (both arms' paths
+moved by minus their calibration errors as the simulator's camera measures them,
+``observe_tool_offset`` and ``observe_jaw_offset``, and the slack for a wide shunt's screw on PSM1's
+path; dilation + screw only, ``act_in``; README "Residual RL"); ``residual_v4``, the previous
+release's, cloned from ``slack_and_tool_offset`` (PSM2's error only, insertion stage). Both need
+the simulator, so on a dVRK use ``residual_v3``, cloned from ``slack_for_wide_screw`` (PSM1's path,
+the controller's plan observed); ``residual_v2``, cloned from the rule for wide shunts without the
+plan (``slack_for_wide_shunts``, a deadband of 0.1); ``residual_v1``, cloned from the ungated rule
 (``slack_while_straightening``); ``residual_v0``, the first release's SAC residual on PSM2."""
 DEMO_PREFIX = "demo:"
 """``demo:NAME`` is the hand-written residual NAME of ``policies.demonstrations`` (e.g.

@@ -15,8 +15,8 @@ failed trials' indices.
 | ``zero_psm2`` | PSM2 (the shunt arm) | the scripted controller |
 | ``zero_psm1`` | PSM1 (the rim arm) | the scripted controller |
 | ``slack_zero_psm2`` | PSM2 | ``demo:slack_for_wide_screw`` (``residual_v3``'s rule) |
-| ``residual_zero_psm1`` | PSM1 | the shipped ``residual`` (which measures PSM2's error itself) |
-| ``residual_psm1_at_insertion`` | PSM1, from the insertion's start only (it then moves by minus its error, as an insertion-stage residual could) | the shipped ``residual`` |
+| ``residual_zero_psm1`` | PSM1 | ``residual_v4`` (shipped when it ran; it measures PSM2's error itself) |
+| ``residual_psm1_at_insertion`` | PSM1, from the insertion's start only (it then moves by minus its error, as an insertion-stage residual could) | ``residual_v4`` |
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ VARIANTS: dict[str, tuple[str, ...]] = {
 """The variants of the module docstring's table -> the arms whose calibration error is set to 0 at the start."""
 AT_INSERTION: dict[str, str] = {"residual_psm1_at_insertion": "psm1"}
 """Variants -> the arm whose calibration error is set to 0 when the insertion stage starts."""
-POLICIES: dict[str, str] = {"slack": "demo:slack_for_wide_screw", "residual": "residual"}
+POLICIES: dict[str, str] = {"slack": "demo:slack_for_wide_screw", "residual": "residual_v4"}
 """A variant's name prefix -> the policy it runs (otherwise the scripted controller)."""
 
 

@@ -763,8 +763,14 @@ def test_recorded_experiment_hyperparameters_build_their_env_and_model(path):
 def test_the_shipped_residuals_load_with_their_training_metadata(name):
     env = gym.make("AVSI/ShuntInsertion-v0", **ORACLE)
     policy = load_policy(name, env)
-    assert SHIPPED_MODELS[name].is_file() and policy.task == "insertion"
-    if name == "residual":  # PSM1's pull axis and PSM2's translation, on their paths, seeing PSM2's tool offset
+    assert SHIPPED_MODELS[name].is_file() and policy.task == ("full" if name == "residual" else "insertion")
+    if name == "residual":  # both arms' translation, on their paths, from the start, seeing both measured errors
+        np.testing.assert_array_equal(policy.alpha, np.float32(([0.15] * 3 + [0.0] * 4) * 2))
+        assert policy.path is not None and policy.read_forces is not None and policy.plan is not None
+        assert len(policy.trackers) == 2 and policy.deadband == 0.5
+        assert policy.acting and not load_policy(name, env, experiment_config("no_dilation")).acting
+        assert not load_policy(name, env, experiment_config("dilation_only")).acting
+    elif name == "residual_v4":  # PSM1's pull axis and PSM2's translation, on their paths, seeing PSM2's tool offset
         np.testing.assert_array_equal(policy.alpha, np.float32([0.15] + [0.0] * 6 + [0.15] * 3 + [0.0] * 4))
         assert policy.path is not None and policy.read_forces is not None and policy.plan is not None
         assert len(policy.trackers) == 1 and policy.deadband == 0.5
