@@ -226,8 +226,8 @@ class ResidualModelPolicy:
         self.action_dims = np.arange(n_model) if action_dims is None else np.asarray(action_dims, dtype=int)
         self.read_forces = _force_sensor(env, self.source) if observe_forces else None
         # The calibration errors it observes, measured at each episode's start: PSM2's, then PSM1's.
-        self.trackers = [_tool_tracker(env, self.source, method) for method, observed in
-                         (("measure_tool_offset", observe_tool_offset), ("measure_jaw_offset", observe_jaw_offset)) if observed]  # fmt: skip
+        observed = {"measure_tool_offset": observe_tool_offset, "measure_jaw_offset": observe_jaw_offset}
+        self.trackers = [_tool_tracker(env, self.source, method) for method, on in observed.items() if on]
         self.measured: np.ndarray | None = None
         trained = residual.get("scripted_config") or {}
         # The table's ablation (config) decides dilate/screw; the rest of the tuning is the training's.
