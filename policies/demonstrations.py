@@ -373,12 +373,16 @@ class SlackAndToolOffset(SlackForWideScrew):
         rule.tool_slice = slice(start, start + N_TOOL_OFFSET)
         return rule
 
+    def push_toward(self, target: np.ndarray, path_offset: np.ndarray) -> np.ndarray:
+        """The proportional push (rows, per world axis) that drives an arm's path offset to
+        ``target`` (both m): full while the gap is over one step, ``step_m``."""
+        return np.clip((target - path_offset) / self.step_m, -1.0, 1.0)
+
     def actions(self, obs: np.ndarray) -> np.ndarray:
         action = super().actions(obs)
         measured = obs[:, self.tool_slice] * FEATURE_SCALE  # p_seen - p_believed, cm -> m
         psm2_offset = obs[:, -N_OFFSET_AXES:] * FEATURE_SCALE  # the last arm's path offset, cm -> m
-        gap = -measured - psm2_offset
-        push = np.clip(gap / self.step_m, -1.0, 1.0)
+        push = self.push_toward(-measured, psm2_offset)
         inserting = obs[:, INSERTION_STAGE] > 0.5
         action[:, self.psm2_index] = np.where(inserting[:, None], push, 0.0)
         return action
@@ -444,7 +448,7 @@ class SlackAndArmOffsets(SlackAndToolOffset):
         action = super().actions(obs)
         measured = obs[:, self.jaw_slice] * FEATURE_SCALE  # p_seen - p_believed of PSM1's jaw, cm -> m
         psm1_offset = obs[:, -2 * N_OFFSET_AXES : -N_OFFSET_AXES] * FEATURE_SCALE  # the first arm's path offset
-        push = np.clip((-measured - psm1_offset) / self.step_m, -1.0, 1.0)
+        push = self.push_toward(-measured, psm1_offset)
         dilating = obs[:, DILATION_STAGE] > 0.5
         x, y, z = self.psm1_index
         action[:, x] = np.where(dilating, push[:, 0], action[:, x])  # the slack's (0 or a push) after the dilation

@@ -37,9 +37,7 @@ from avsi_gym.envs.observation import OBS_DIM, ObsView
 from avsi_gym.motion import ARM_ACTION_DIM
 from policies.residual import (
     N_FORCES,
-    N_JAW_OFFSET,
     N_OFFSET_AXES,
-    N_TOOL_OFFSET,
     PLAN_FIELDS,
     PathOffsets,
     acts_in,
@@ -49,6 +47,7 @@ from policies.residual import (
     compose,
     default_alpha,
     expand_residual,
+    n_measured_offsets,
     plan_features,
     residual_alpha,
     residual_observation,
@@ -313,7 +312,7 @@ def _check_spaces(model, n_env: int, source: Path, observe_forces: bool = False,
         raise PolicyLoadError(f"{source}: a residual for {n_model} action dimensions cannot drive this env's {n_env}")
     n_forces = N_FORCES if observe_forces else 0
     n_plan = len(PLAN_FIELDS) if observe_plan else 0
-    n_tool = N_TOOL_OFFSET * observe_tool_offset + N_JAW_OFFSET * observe_jaw_offset
+    n_tool = n_measured_offsets(observe_tool_offset, observe_jaw_offset)
     n_offsets = N_OFFSET_AXES * (n_model // ARM_ACTION_DIM) if accumulate else 0
     expected = (OBS_DIM + n_model + n_forces + n_plan + n_tool + n_offsets,)
     if obs.shape != expected:

@@ -174,7 +174,12 @@ def tool_offset_index(n_action: int, observe_forces: bool, observe_plan: bool) -
 
 def jaw_offset_index(n_action: int, observe_forces: bool, observe_plan: bool, observe_tool_offset: bool) -> int:
     """Where PSM1's measured jaw offset starts in a residual observation with ``observe_jaw_offset``."""
-    return tool_offset_index(n_action, observe_forces, observe_plan) + (N_TOOL_OFFSET if observe_tool_offset else 0)
+    return tool_offset_index(n_action, observe_forces, observe_plan) + n_measured_offsets(observe_tool_offset, False)
+
+
+def n_measured_offsets(observe_tool_offset: bool, observe_jaw_offset: bool) -> int:
+    """How many measured calibration-error entries a residual observation has (PSM2's, then PSM1's)."""
+    return N_TOOL_OFFSET * bool(observe_tool_offset) + N_JAW_OFFSET * bool(observe_jaw_offset)
 
 
 def measured_offsets(env: gym.Env, observe_tool_offset: bool, observe_jaw_offset: bool) -> np.ndarray | None:
@@ -206,7 +211,7 @@ def residual_observation_space(
     assert low.shape == (OBS_DIM,)
     n_forces = N_FORCES if observe_forces else 0
     n_plan = len(PLAN_FIELDS) if observe_plan else 0
-    n_tool = (N_TOOL_OFFSET if observe_tool_offset else 0) + (N_JAW_OFFSET if observe_jaw_offset else 0)
+    n_tool = n_measured_offsets(observe_tool_offset, observe_jaw_offset)
     n_offsets = N_OFFSET_AXES * (n_action // ARM_ACTION_DIM) if accumulate else 0
     offset_bound = PATH_OFFSET_LIMIT / FEATURE_SCALE
     low = np.concatenate([low, -np.ones(n_action), np.zeros(n_forces + n_plan), np.full(n_tool, -TOOL_OFFSET_BOUND),
@@ -495,7 +500,7 @@ class ResidualWrapper(gym.Wrapper):
             self.n_action, self.observe_forces, self.accumulate, self.observe_plan, self.observe_tool_offset,
             self.observe_jaw_offset,
         )
-        n_measured = N_TOOL_OFFSET * self.observe_tool_offset + N_JAW_OFFSET * self.observe_jaw_offset
+        n_measured = n_measured_offsets(self.observe_tool_offset, self.observe_jaw_offset)
         self._measured = np.zeros(n_measured) if n_measured else None  # reset() measures them
         self._base_action = np.zeros(self.n_action, dtype=np.float32)
         self._plan = plan_features(self.scripted_config) if self.observe_plan else None  # reset() sets each episode's
@@ -685,6 +690,7 @@ __all__ = [
     "default_alpha",
     "jaw_offset_index",
     "measured_offsets",
+    "n_measured_offsets",
     "PLAN_FIELDS",
     "plan_features",
     "plan_index",

@@ -33,7 +33,8 @@ TOOL_CAMERA = "tool_cam"
 JAW_CAMERA = "jaw_cam"
 """The crop of the paper's camera around PSM1's jaw at its start."""
 MIN_SHUNT_POINTS = 200
-"""Fewer shunt points than this with a depth: the shunt is not seen well enough to measure."""
+"""Fewer points of the tool (the shunt, or PSM1's jaw) than this with a depth: it is not seen well
+enough to measure."""
 REFINE_ITERATIONS = 3
 """Render-and-compare rounds: the first removes nearly all of the error, the others the
 change of the visible surface with the offset."""
@@ -87,9 +88,8 @@ def jaw_geoms(model: mujoco.MjModel, arm: str = "psm1") -> np.ndarray:
     """The geom ids of ``arm``'s jaw: its two fingers and the wrist block they hinge on (what
     :data:`JAW_CAMERA` measures PSM1 by). The shaft is left out: the crop cuts it, so its
     visible part would move less than the arm does."""
-    bodies = {model.body(f"{arm}_finger_{side}").id for side in "ab"}
-    fingers = [g for g in range(model.ngeom) if int(model.geom_bodyid[g]) in bodies]
-    return np.array(sorted([*fingers, model.geom(f"{arm}_wrist").id]))
+    fingers = np.flatnonzero(np.isin(model.geom_bodyid, [model.body(f"{arm}_finger_{side}").id for side in "ab"]))
+    return np.union1d(fingers, [model.geom(f"{arm}_wrist").id])
 
 
 def render_tool(renderer: mujoco.Renderer, model: mujoco.MjModel, data: mujoco.MjData, camera: str,
