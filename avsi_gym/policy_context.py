@@ -21,8 +21,8 @@ tracker (``tool_tracking="network"``, :mod:`avsi_gym.envs.tool_tracking`) is ano
 non-privileged, implementation of ``tool_offset``, ``jaw_offset`` and ``shunt_grasp``
 (:data:`TRACKER_SENSORS`), and a context that has it provides it under the same names. A
 context that refuses privileged sensors (``allows_privileged`` False: the dVRK runner's)
-refuses a policy needing one whose only implementation it knows of is privileged, by the
-flag, naming it (:meth:`PolicyContext.refused`).
+refuses a policy needing one whose every implementation it knows of is privileged, by the
+flag, naming it (:meth:`PolicyContext.refused`); one it merely lacks is named as missing.
 """
 
 from __future__ import annotations
@@ -205,12 +205,13 @@ class PolicyContext:
 
     def refused(self, names: Iterable[str]) -> tuple[str, ...]:
         """Those of ``names`` this context refuses as privileged: its own implementation is
-        privileged, or it has none and the simulator's (the only other one known) is, while
-        it does not allow privileged sensors."""
+        privileged, or it has none and every implementation known (the simulator's, the camera
+        tool tracker's) is, while it does not allow privileged sensors. A sensor the tracker
+        could measure is missing, not refused."""
         names = tuple(names)
         if self.allows_privileged:
             return ()
-        return tuple(n for n in names if _implementation(self, n).privileged)
+        return tuple(n for n in names if all(spec.privileged for spec in _implementations(self, n)))
 
     def missing(self, names: Iterable[str]) -> tuple[str, ...]:
         """Those of ``names`` this context has no implementation of and does not refuse."""
@@ -223,8 +224,11 @@ class PolicyContext:
         return tuple(n for n in names if n in self.sensors and self.sensors[n].privileged)
 
 
-def _implementation(context: PolicyContext, name: str) -> SensorSpec:
-    return context.sensors[name].spec if name in context.sensors else SIMULATOR_SENSORS[name]
+def _implementations(context: PolicyContext, name: str) -> tuple[SensorSpec, ...]:
+    """The context's own implementation of ``name``, or else every one known."""
+    if name in context.sensors:
+        return (context.sensors[name].spec,)
+    return tuple(known[name] for known in (SIMULATOR_SENSORS, TRACKER_SENSORS) if name in known)
 
 
 @runtime_checkable

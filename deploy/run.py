@@ -76,11 +76,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"avsi-dvrk run: {exc}", file=sys.stderr)
         return 2
     control_dt = args.speed_scale / config.rate_hz
-    from avsi_gym.dvrk.runner import GripForceGauge, trial_context
+    from avsi_gym.dvrk.runner import GripForceGauge, trial_context, trial_scene
+    from avsi_gym.dvrk.tool_tracking import DvrkToolTracker
     from policies.loading import ResidualModelPolicy
 
-    # What a dVRK gives a policy: the arms, the trial's shunt, the tick, the arms' measured_cf; no privileged sensor.
-    context = trial_context(config.shunt_od_m, control_dt, grip_forces=GripForceGauge())
+    # What a dVRK gives a policy: the arms, the trial's shunt, the tick, the arms' measured_cf, the camera tool
+    # tracker's measurements (both arms' calibration errors, the shunt in PSM2's jaw); no privileged sensor.
+    tracker = DvrkToolTracker(trial_scene(config.shunt_od_m))
+    tracker.warm_up()  # not in the trial's first tick
+    context = trial_context(config.shunt_od_m, control_dt, grip_forces=GripForceGauge(), tool_tracker=tracker)
     policy = _load_policy(args, context)
     if policy is None:
         return 2
@@ -153,6 +157,10 @@ def _run(args, config, context, policy) -> int:
     print(f"avsi-dvrk run: {summary['status']}: {summary['detail']} ({summary['ticks']} ticks, {summary['wall_time_s']:.1f} s)", flush=True)
     for r in summary["refusals"]:
         print(f"  refused: {r['arm']} {r['command']} by {r['rule']}: {r['detail']}")
+    if summary.get("tool_tracking"):
+        from avsi_gym.dvrk.tool_tracking import tracking_line
+
+        print(f"avsi-dvrk run: {tracking_line(summary['tool_tracking'])}")
     print(f"avsi-dvrk run: verdict: {verdict_line(summary, simulated=config.sim_namespace is not None)}")
     print(f"avsi-dvrk run: log: {log.dir} (log.jsonl, summary.json, frames/; 'avsi-dvrk replay {log.dir}' draws it)", flush=True)
     ok = summary["status"] == "completed" or (args.dry_run and summary["status"] == "time_limit")

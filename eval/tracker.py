@@ -1,7 +1,7 @@
 """``avsi-eval tracker``: how well the tool tracker measures the arms and the shunt, against the truth.
 
     avsi-eval tracker [--episodes 200] [--seed 1000] [--labels network|renderer] [--segmenter tools|PATH]
-                      [--grasp unknown|known] [--json] [--out results/tracker] [--no-progress]
+                      [--grasp unknown|known] [--frames crops|workspace] [--json] [--out results/tracker] [--no-progress]
 
 Each episode is a seeded reset of ``AVSI/ShuntInsertion-v0`` (the Table I conditions in turn),
 whose arms start with their drawn calibration errors. With ``--grasp unknown`` (the default) the
@@ -10,7 +10,9 @@ drawn per episode); the crops ``jaw_cam`` and ``tool_cam`` are rendered as the c
 (sensor noise, structured-light depth, clear PVC failures: :mod:`avsi_gym.perception.tool_camera`),
 segmented by the tool network (``--labels network``) or by the renderer (``--labels renderer``,
 an upper bound), and tracked (:mod:`avsi_gym.perception.tool_tracker`) from where the arms report
-they are. Reported per measurement: the median, 90th percentile and found share of
+they are. With ``--frames workspace`` the crops are cut instead from one frame of the whole
+workspace, as ``avsi-dvrk run`` does (:mod:`avsi_gym.dvrk.tool_tracking`: the frame
+``avsi-dvrk sim-server`` serves, the arms' models built from their measured poses). Reported per measurement: the median, 90th percentile and found share of
 
 - each arm's calibration error (``|estimate - truth|``, mm),
 - the shunt's axis direction in the world (deg) and its leading end's position (mm), as the
@@ -42,7 +44,11 @@ from tqdm import tqdm
 from avsi_gym.cli import positive_int
 from avsi_gym.camera import rgb_sensor_noise
 from avsi_gym.envs.base import RGB_SENSOR_SIGMA
+from avsi_gym.dvrk.tool_tracking import DvrkToolTracker
 from avsi_gym.envs.tool_tracking import believed_scene
+from avsi_gym.perception.frames import RGBDFrame
+from avsi_gym.perception.render import painted_rim
+from avsi_gym.scene.builder import WORKSPACE_CAMERA, workspace_camera
 from avsi_gym.perception.tool import JAW_CAMERA, TOOL_CAMERA
 from avsi_gym.perception.tool_camera import capture_tool_frame
 from avsi_gym.perception.tool_tracker import ToolFrame, ToolTracker
@@ -62,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--segmenter", default="tools", help="tool segmenter: 'tools' (shipped) or a file")
     parser.add_argument("--grasp", choices=("unknown", "known"), default="unknown",
                         help="the shunt placed as a hand-off leaves it (default) or exactly where expected")  # fmt: skip
+    parser.add_argument("--frames", choices=("crops", "workspace"), default="crops",
+                        help="crops: the envs' (rendered around each tool); workspace: a dVRK run's (one frame "
+                             "of the workspace, cut into the crops, avsi_gym.dvrk.tool_tracking)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.add_argument("--out", type=Path, help="also write summary.json and episodes.jsonl here")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -110,7 +119,25 @@ class LabelSource:
         return self.segmenter.predict_labels(rgb_sensor_noise(capture.rgb, rng, RGB_SENSOR_SIGMA))
 
 
-def run_episode(index: int, seed: int, labels: LabelSource, grasp_mode: str) -> Episode:
+def _track_workspace(base, actual: mujoco.MjData, rng: np.random.Generator, episode: Episode):
+    """A dVRK run's path: the workspace frame of the scene ``actual`` as the camera gives it, cut
+    into the crops and tracked from the arms' measured poses (:class:`DvrkToolTracker`)."""
+    sim = base.sim
+    _, width, height = workspace_camera(base.scene)
+    with mujoco.Renderer(sim.model, height, width) as renderer:
+        cap = capture_tool_frame(renderer, sim.model, actual, WORKSPACE_CAMERA, rng, base.noise.depth_sigma,
+                                 decorate=painted_rim(sim.model, sim.rim_points()))  # fmt: skip
+    frame = RGBDFrame(rgb_sensor_noise(cap.rgb, rng, RGB_SENSOR_SIGMA), cap.depth, cap.K, cap.T_world_cam)
+    tracker = DvrkToolTracker(base.scene)
+    tracker.warm_up()  # a run compiles its model and loads the network before the trial
+    t0 = time.perf_counter()
+    tracked = tracker.measure(frame, {n: sim.tip_pose(n) for n in ("psm1", "psm2")},
+                                                  {n: sim.jaw_angle(n) for n in ("psm1", "psm2")})  # fmt: skip
+    episode.times_ms[WORKSPACE_CAMERA] = 1e3 * (time.perf_counter() - t0)
+    return {"psm1": tracked.psm1, "psm2": tracked.psm2}, tracked.shunt_grasp
+
+
+def run_episode(index: int, seed: int, labels: LabelSource, grasp_mode: str, frames: str = "crops") -> Episode:
     """Track one episode's two crops and score them (see the module's docstring)."""
     cell = TABLE1_CELLS[index % len(TABLE1_CELLS)]
     env = make_env(cell, perception="oracle")
@@ -129,17 +156,23 @@ def run_episode(index: int, seed: int, labels: LabelSource, grasp_mode: str) -> 
         renderer = mujoco.Renderer(sim.model, px, px)
         tracker = ToolTracker(sim.model, px, px)
         try:
-            for arm, camera in (("psm1", JAW_CAMERA), ("psm2", TOOL_CAMERA)):
-                cap = capture_tool_frame(renderer, sim.model, actual, camera, rng, base.noise.depth_sigma)
-                t0 = time.perf_counter()
-                frame = ToolFrame(labels(cap, rng), cap.depth, camera)
-                if arm == "psm1":
-                    estimate = tracker.psm1(frame, believed)
-                else:
-                    estimate, placement = tracker.psm2(frame, believed)
-                episode.times_ms[camera] = 1e3 * (time.perf_counter() - t0)
+            if frames == "workspace":
+                estimates, placement = _track_workspace(base, actual, rng, episode)
+            else:
+                estimates = {}
+                for arm, camera in (("psm1", JAW_CAMERA), ("psm2", TOOL_CAMERA)):
+                    cap = capture_tool_frame(renderer, sim.model, actual, camera, rng, base.noise.depth_sigma)
+                    t0 = time.perf_counter()
+                    frame = ToolFrame(labels(cap, rng), cap.depth, camera)
+                    if arm == "psm1":
+                        estimates[arm] = tracker.psm1(frame, believed)
+                    else:
+                        estimates[arm], placement = tracker.psm2(frame, believed)
+                    episode.times_ms[camera] = 1e3 * (time.perf_counter() - t0)
+            for arm, estimate in estimates.items():
                 truth = sim.arms[arm].calibration_offset
                 episode.errors[f"{arm}_mm"] = 1e3 * float(np.linalg.norm(estimate.offset - truth)) if estimate.found else None
+            estimate = estimates["psm2"]
             found = estimate.found and placement.found
             shunt = _shunt_errors(sim, believed, estimate.offset, placement.grasp, body_pose(actual, sim.model.body("shunt").id))
             episode.errors.update({k: (v if found else None) for k, v in shunt.items()})
@@ -207,15 +240,19 @@ def markdown(summary: dict, config: dict) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     torch.set_num_threads(1)  # one core per frame, as the tracker's time is reported
+    if args.frames == "workspace" and (args.labels, args.segmenter) != ("network", "tools"):
+        print("avsi-eval tracker: error: --frames workspace tracks as a dVRK run does, with the shipped tool network "
+              "(--labels network --segmenter tools)", file=sys.stderr)  # fmt: skip
+        return 2
     try:
         labels = LabelSource(args.labels, args.segmenter)
     except (FileNotFoundError, ValueError) as exc:
         print(f"avsi-eval tracker: error: {exc}", file=sys.stderr)
         return 2
     bar = tqdm(range(args.episodes), desc="avsi-eval tracker", unit="episode", disable=args.no_progress)
-    episodes = [run_episode(i, args.seed + i, labels, args.grasp) for i in bar]
+    episodes = [run_episode(i, args.seed + i, labels, args.grasp, args.frames) for i in bar]
     config = {"episodes": args.episodes, "seed": args.seed, "labels": args.labels, "segmenter": args.segmenter,
-              "grasp": args.grasp}  # fmt: skip
+              "grasp": args.grasp, "frames": args.frames}  # fmt: skip
     summary = {**summarize(episodes), "config": config}
     print(json.dumps(summary, indent=2) if args.json else markdown(summary, config))
     if args.out is not None:

@@ -117,15 +117,16 @@ def make_policy(policy: str, env, experiment: str):
 PRESETS: dict[str, dict[str, str]] = {"paper": {}, "robot": {"shunt_grasp": "handoff"}}
 """Env options of each Table I preset: ``paper`` the paper's conditions; ``robot`` the shunt placed in
 PSM2's jaw as a hand-off leaves it, unknown to the controller (``docs/tool_tracking.md``)."""
-POLICY_ENV_OPTIONS: dict[str, dict[str, str]] = {"scripted-tracked": {"tool_tracking": "network"}}
-"""Env options a policy needs: the tracked controller reads the camera tool tracker."""
-
-
 def env_options(policy: str, preset: str = "paper") -> dict[str, str]:
-    """The env options of a trial of ``policy`` under ``preset``."""
+    """The env options of a trial of ``policy`` under ``preset``, with those its sensors need
+    (``policies.loading.sensing_options``: the tracked controller's and a model's camera tool
+    tracker). The scene and its draws are the same whatever they are: the tracker's own generator
+    is drawn last at reset, so trials of any two policies on one seed stay paired."""
+    from policies.loading import sensing_options
+
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; they are {', '.join(PRESETS)}")
-    return {**PRESETS[preset], **POLICY_ENV_OPTIONS.get(policy, {})}
+    return {**PRESETS[preset], **sensing_options(policy)}
 
 
 def make_env(cell: Cell, perception: str = "unet", render_mode: str | None = None, **kwargs):

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.trial import EXPERIMENTS, Cell, make_env, make_policy, run_episode, trial_seed
+from eval.trial import EXPERIMENTS, Cell, env_options, make_env, make_policy, run_episode, trial_seed
 
 HOLD_FINAL_S = 2.0
 """Seconds the last frame (with the verdict) is held at the end of the video."""
@@ -153,7 +153,7 @@ class Recorder:
 
 def record(args: argparse.Namespace, cell: Cell, seed: int) -> tuple[dict, int]:
     """Roll one episode, writing a frame per control step; returns the final info and the frame count."""
-    env = make_env(cell, render_mode="rgb_array", width=args.width, height=args.height)
+    env = make_env(cell, render_mode="rgb_array", width=args.width, height=args.height, **env_options(args.policy))
     try:
         fps = args.fps or float(env.metadata.get("render_fps", 25))
         policy = make_policy(args.policy, env, cell.experiment)

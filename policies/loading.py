@@ -107,6 +107,23 @@ def load_policy(path_or_name: str | Path, env: PolicyContext | gym.Env, config: 
     return ResidualModelPolicy(model, env, model_spec(meta, model, path), config, source=path)
 
 
+SENSING_OPTIONS = ("tool_tracking",)
+"""Env options that decide how a policy's sensors measure (not the scene): a model trained with
+``tool_tracking="network"`` observes the camera tool tracker and must be evaluated with it."""
+
+
+def sensing_options(path_or_name: str | Path) -> dict[str, Any]:
+    """The env options a policy's sensors need (:data:`SENSING_OPTIONS`): the tracked controllers'
+    camera tool tracker, a model's from its metadata's ``env_kwargs``; {} for the rest."""
+    name = str(path_or_name)
+    if name in TRACKED_CONTROLLERS:
+        return {"tool_tracking": "network"}
+    if name in CONTROLLERS or name.startswith(DEMO_PREFIX):
+        return {}
+    kwargs = read_metadata(_resolve(path_or_name)).get("env_kwargs", {})
+    return {k: kwargs[k] for k in SENSING_OPTIONS if k in kwargs}
+
+
 def _resolve(path_or_name: str | Path) -> Path:
     name = str(path_or_name)
     if name in SHIPPED_MODELS:

@@ -173,7 +173,8 @@ def _missing_message(spec: ResidualSpec, wanted: list, refused: Sequence[str], m
     if "grip_forces" in missing:
         hints.append("avsi-dvrk run reads grip forces from the arms' measured_cf")
     if any(n.endswith("_offset") for n in (*refused, *missing)):
-        hints.append("avsi-dvrk run has no tool tracker yet: on a dVRK, --policy residual_v3 needs none")
+        hints.append("the camera tool tracker measures both offsets (an env's tool_tracking='network', avsi-dvrk run's "
+                     "DvrkToolTracker)")
     return (f"{source}: the model observes {_listed([f.needs for f in wanted])}, and {provider} cannot provide "
             f"{_listed([f.needs for f in lacking], 'or')} ({'; '.join(why)}); {'; '.join(hints)}")  # fmt: skip
 

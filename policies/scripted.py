@@ -232,8 +232,8 @@ class ScriptedPolicy:
         if tracked:
             if "shunt_grasp" not in context.sensors or context.sensors["shunt_grasp"].privileged:
                 raise ValueError(f"the tracked controller reads the camera tool tracker's shunt_grasp, which "
-                                 f"{context.provider} does not provide (an env gives it with tool_tracking='network'; "
-                                 f"the dVRK runner has no tool tracker yet)")  # fmt: skip
+                                 f"{context.provider} does not provide (an env gives it with tool_tracking='network', "
+                                 f"a dVRK run's context with a DvrkToolTracker)")  # fmt: skip
             reader = context.sensors["shunt_grasp"]
         return cls(config, context.arms, context.scene, context.control_dt, reader)
 

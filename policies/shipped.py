@@ -18,12 +18,15 @@ SHIPPED_MODELS: dict[str, Path] = {
 }
 """Names of the models shipped with the package -> their files: ``residual``, SAC's actor cloned
 from ``policies.demonstrations``' rule ``slack_and_arm_offsets`` on the whole task (both arms' paths
-moved by minus their calibration errors as the simulator's camera measures them,
+moved by minus their calibration errors as the camera tool tracker measures them,
 ``observe_tool_offset`` and ``observe_jaw_offset``, and the slack for a wide shunt's screw on PSM1's
-path; dilation + screw only, ``act_in``; README "Residual RL"). It needs the simulator, so on a dVRK
-use ``residual_v3``, cloned from ``slack_for_wide_screw`` (PSM1's path, the controller's plan observed)."""
-DVRK_MODELS = ("residual_v3",)
-"""The shipped models a dVRK can run: they observe nothing but what its arms measure."""
+path; dilation + screw only, ``act_in``; README "Policies"), and ``residual_v3``, cloned from
+``slack_for_wide_screw`` (PSM1's path, the controller's plan observed)."""
+DVRK_MODELS = ("residual", "residual_v3")
+"""The shipped models a dVRK can run: they observe what its arms and camera measure (``residual``
+the camera tool tracker's offsets: an env's ``tool_tracking="network"``, a dVRK run's
+``DvrkToolTracker``; in an env with the default ``tool_tracking="renderer"`` the same sensors are the
+simulator's privileged render-and-compare)."""
 
 FORMER_FILES: dict[str, str] = {"residual_arm_sac": "residual", "residual_screw_sac": "residual_v3"}
 """Earlier file stems of the shipped models -> their names: a path to the old file in

@@ -91,7 +91,7 @@ def test_check_reports_and_moves_nothing_then_names_what_is_missing(sim):
         out = avsi_dvrk(ros, "check", "--config", str(config), timeout=60)
         assert out.returncode == 0, out.stdout + out.stderr
         assert "psm1: DISABLED, homed False" in out.stdout and "psm2: DISABLED" in out.stdout
-        assert "camera (ros): 256x256" in out.stdout and "check: OK (nothing was moved)" in out.stdout
+        assert "camera (ros): 870x563" in out.stdout and "check: OK (nothing was moved)" in out.stdout
         assert recorder.seen == []
     finally:
         recorder.close()

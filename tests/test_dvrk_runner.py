@@ -74,7 +74,7 @@ class StillCamera(Camera):
 def bench():
     """The simulator-backed dVRK's scene and config, without ROS; the shipped U-Net."""
     server = SimDvrk(8.0, 0.0, seed=1)
-    frame = server.base.perception_frame(np.random.default_rng(5))
+    frame = server.base.workspace_frame(np.random.default_rng(5))  # what the server serves
     snapshot = server._read_state()
     perception = RimPerception(load_segmenter("unet"), rim_thickness=PAINTED_RIM_THICKNESS)
     yield server, CameraFrame(frame.rgb, frame.depth, frame.K, 0.0), snapshot, perception

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 import avsi_gym  # noqa: F401  (registers the env ids)
-from avsi_gym.dvrk.runner import GripForceGauge, trial_context
+from avsi_gym.dvrk.runner import GripForceGauge, trial_context, trial_scene
+from avsi_gym.dvrk.tool_tracking import DvrkToolTracker
 from avsi_gym.policy_context import (
     SENSOR_NAMES,
     SIMULATOR_SENSORS,
@@ -53,8 +54,10 @@ def test_every_sensor_has_a_name_and_a_flag_and_the_features_name_them():
     tracker = SensorSpec("tool_offset", "PSM2's calibration error", False, "a tool tracker")
     context = PolicyContext(("psm1", "psm2"), SceneSpec(), 0.04, Sensors((Sensor(tracker, lambda: None),)),
                             provider="a robot with a tracker", allows_privileged=False)  # fmt: skip
-    assert context.refused(["tool_offset", "jaw_offset"]) == ("jaw_offset",)
-    assert context.missing(["tool_offset", "grip_forces"]) == ("grip_forces",)
+    # jaw_offset it lacks: the camera tool tracker could measure it, so it is missing, not refused;
+    # calibration_error only the simulator knows, so it is refused.
+    assert context.refused(["tool_offset", "jaw_offset", "calibration_error"]) == ("calibration_error",)
+    assert context.missing(["tool_offset", "jaw_offset", "grip_forces"]) == ("jaw_offset", "grip_forces")
     with pytest.raises(ValueError, match="one sensor per name"):
         Sensors((Sensor(tracker, lambda: None), Sensor(tracker, lambda: None)))
 
@@ -100,26 +103,36 @@ def test_which_sensors_a_model_needs_and_which_of_them_are_privileged_can_be_ask
         needed = features.sensors_needed(policy.spec)
         assert set(needed) == {s.name for s in policy.step.sensors.values()}
         assert policy.privileged_sensors == features.privileged_in_simulator(policy.spec)
-        # avsi-dvrk run's help names the models a dVRK can run: exactly those needing no privileged sensor.
-        assert (name in DVRK_MODELS) == (policy.privileged_sensors == ()), name
-    assert load_policy("residual", env).privileged_sensors == ("tool_offset", "jaw_offset")
+    assert load_policy("residual", env).privileged_sensors == ("tool_offset", "jaw_offset")  # the renderer's
+    tracked = gym.make("AVSI/ShuntInsertion-v0", **ORACLE, tool_tracking="network")
+    assert load_policy("residual", tracked).privileged_sensors == ()  # the same sensors from the camera tool tracker
+    # avsi-dvrk run's help names the models a dVRK can run: each loads for a dVRK run's context.
+    dvrk = trial_context(0.008, 0.04, grip_forces=GripForceGauge(), tool_tracker=DvrkToolTracker(trial_scene(0.008)))
+    for name in SHIPPED_MODELS:
+        if name in DVRK_MODELS:
+            assert load_policy(name, dvrk).privileged_sensors == ()
+        else:
+            with pytest.raises(PolicyLoadError):
+                load_policy(name, dvrk)
     env.close()
+    tracked.close()
 
 
 def test_a_context_that_refuses_privileged_sensors_refuses_a_model_by_the_flag():
     env = gym.make("AVSI/ShuntInsertion-v0", **ORACLE)
     public = env.unwrapped.policy_context(privileged=False)  # what a robot could provide, in the simulator
     assert public.sensors.names == ("grip_forces",) and not public.allows_privileged
-    with pytest.raises(PolicyLoadError, match=r"tool_offset and jaw_offset are privileged sensors"):
-        load_policy("residual", public)
+    with pytest.raises(PolicyLoadError, match=r"it has no sensor tool_offset or jaw_offset.*tool_tracking='network'"):
+        load_policy("residual", public)  # the renderer's offsets are left out, and the tracker would measure them
     assert load_policy("residual_v3", public).privileged_sensors == ()
-    dvrk = trial_context(0.008, 0.04, grip_forces=GripForceGauge())
+    dvrk = trial_context(0.008, 0.04, grip_forces=GripForceGauge())  # without the camera tool tracker
     with pytest.raises(PolicyLoadError, match=r"the dVRK runner cannot provide PSM2's measured tool offset or PSM1's "
-                                              r"measured jaw offset \(tool_offset and jaw_offset are privileged"):  # fmt: skip
+                                              r"measured jaw offset \(it has no sensor tool_offset or jaw_offset\).*"
+                                              r"camera tool tracker measures both"):  # fmt: skip
         load_policy("residual", dvrk)
     spec = ResidualSpec.from_options("full", observe_tool_offset=True)
-    with pytest.raises(MissingSensor, match="tool_offset is a privileged sensor"):
-        ResidualStep(spec, dvrk)
+    with pytest.raises(MissingSensor, match="it has no sensor tool_offset"):
+        ResidualStep(spec, public)
     assert ResidualStep(spec, env).privileged_sensors == ("tool_offset",)
     with pytest.raises(ValueError, match="refuses privileged sensors but was given tool_offset"):
         PolicyContext(("psm2",), SceneSpec(), 0.04, Sensors((Sensor(SIMULATOR_SENSORS["tool_offset"], lambda: None),)),
@@ -132,7 +145,7 @@ def test_the_shipped_models_metadata_say_which_sensors_they_need_without_an_env(
     for name, path in SHIPPED_MODELS.items():
         meta = read_metadata(path)
         spec = ResidualSpec.from_json(meta, str(path))
-        assert features.privileged_in_simulator(spec) == (() if name in DVRK_MODELS else ("tool_offset", "jaw_offset"))
+        assert features.privileged_in_simulator(spec) == (("tool_offset", "jaw_offset") if name == "residual" else ())
 
 
 def test_policies_and_deploy_read_no_env_internals():

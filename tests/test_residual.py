@@ -596,8 +596,8 @@ def test_tool_offset_observing_residual_is_the_baseline_at_zero_and_sees_the_mea
     assert policy.privileged_sensors == ("tool_offset",)
     from avsi_gym.dvrk.runner import trial_context
 
-    with pytest.raises(PolicyLoadError, match=r"tool\.zip.*tool offset.*tool_offset is a privileged sensor"):
-        load_policy(path, trial_context(0.008, 0.04, active_arms=("psm1",)))
+    with pytest.raises(PolicyLoadError, match=r"tool\.zip.*tool offset.*it has no sensor tool_offset.*camera tool tracker"):
+        load_policy(path, trial_context(0.008, 0.04, active_arms=("psm1",)))  # a dVRK run without the tracker
     path.with_suffix(".json").write_text(json.dumps({"algo": "sac", "residual": plain.get_wrapper_attr("residual_config")()}))
     with pytest.raises(PolicyLoadError, match=r"tool\.zip.*observation space"):
         load_policy(path, dilation)
@@ -820,9 +820,9 @@ def test_jaw_offset_observing_residual_sees_psm1s_measured_error_after_psm2s_and
     np.testing.assert_array_equal(policy.measured[0], np.concatenate([tool_cm, jaw_cm]) * 0.01)
     from avsi_gym.dvrk.runner import trial_context
 
-    # One refusal names everything the model needs and the context refuses: both measured offsets, privileged.
+    # One refusal names everything the model needs and the context lacks: both measured offsets.
     with pytest.raises(PolicyLoadError, match=r"jaw\.zip.*PSM2's measured tool offset and PSM1's measured jaw offset.*"
-                                              r"tool_offset and jaw_offset are privileged sensors"):
+                                              r"it has no sensor tool_offset or jaw_offset"):
         load_policy(path, trial_context(0.008, 0.04, active_arms=("psm1",)))
     path.with_suffix(".json").write_text(json.dumps({"algo": "sac", "residual": {**config, "observe_jaw_offset": False}}))
     with pytest.raises(PolicyLoadError, match=r"jaw\.zip.*observation space"):

@@ -180,9 +180,8 @@ def test_a_refusal_names_every_sensor_the_residual_needs():
     with pytest.raises(PolicyLoadError, match=r"src: the model observes grip forces, PSM2's measured tool offset and "
                                               r"PSM1's measured jaw offset, and the dVRK runner cannot provide grip forces, "
                                               r"PSM2's measured tool offset or PSM1's measured jaw offset \(it has no "
-                                              r"sensor grip_forces; tool_offset and jaw_offset are privileged sensors: only "
-                                              r"the simulator measures them, and it refuses privileged sensors\); "
-                                              r".*measured_cf.*residual_v3"):  # fmt: skip
+                                              r"sensor grip_forces or tool_offset or jaw_offset\); "
+                                              r".*measured_cf.*camera tool tracker measures both"):  # fmt: skip
         ResidualModelPolicy(_Constant(spec, 0.0), context, spec, source="src")
 
 

@@ -63,6 +63,8 @@ from avsi_gym.dvrk.config import DvrkConfig
 from avsi_gym.dvrk.observation import ARMS, ActionMapper, ArmSetpoint, Calibration, StageTracker, build_observation
 from avsi_gym.dvrk.safety import SafetyLayer, SafetyViolation
 from avsi_gym.dvrk.sim_bench import SimBench
+from avsi_gym.dvrk.tool_tracking import DvrkToolTracker, TrackerReading
+from avsi_gym.perception.frames import RGBDFrame
 from avsi_gym.perception.oracle import RimEstimate
 from avsi_gym.policy_context import PolicyContext, Sensor, Sensors, SensorSpec
 from avsi_gym.scene.spec import MM, SceneSpec
@@ -141,15 +143,25 @@ PROVIDER = "the dVRK runner"
 """How a refusal names the runner's context."""
 
 
-def trial_context(shunt_od_m: float, control_dt: float, active_arms: tuple[str, ...] = ARMS,
-                  grip_forces: GripForceGauge | None = None) -> PolicyContext:  # fmt: skip
-    """The context a policy for a dVRK trial is built for: ``AVSI/ShuntInsertion-v0``'s arms and
-    scene with this shunt, one tick's ``control_dt``, and the sensors the arms give: the grip
-    forces when a ``GripForceGauge`` is given (the runner feeds it every tick), nothing else.
-    Privileged sensors are refused: a robot has no simulator to measure them."""
+def trial_scene(shunt_od_m: float) -> SceneSpec:
+    """The scene of a dVRK trial: ``AVSI/ShuntInsertion-v0``'s, with this shunt."""
     base = SceneSpec()
-    scene = replace(base, shunt=replace(base.shunt, outer_diameter=float(shunt_od_m)))
+    return replace(base, shunt=replace(base.shunt, outer_diameter=float(shunt_od_m)))
+
+
+def trial_context(shunt_od_m: float, control_dt: float, active_arms: tuple[str, ...] = ARMS,
+                  grip_forces: GripForceGauge | None = None, tool_tracker: DvrkToolTracker | None = None) -> PolicyContext:  # fmt: skip
+    """The context a policy for a dVRK trial is built for: ``AVSI/ShuntInsertion-v0``'s arms and
+    scene with this shunt, one tick's ``control_dt``, and the sensors a dVRK and its camera give:
+    the grip forces when a ``GripForceGauge`` is given (the runner feeds it every tick), and each
+    arm's calibration error and the shunt's placement in PSM2's jaw when a ``DvrkToolTracker`` is
+    (for :func:`trial_scene`; the runner measures with it once, from the frame it finds the rim in).
+    Privileged sensors are refused: a robot has no simulator to measure them."""
+    scene = trial_scene(shunt_od_m)
+    if tool_tracker is not None and tool_tracker.scene != scene:
+        raise ValueError("the tool tracker is for another scene than the trial's: make it with DvrkToolTracker(trial_scene(shunt_od_m))")
     sensors = () if grip_forces is None else (Sensor(MEASURED_CF_GRIP_FORCES, grip_forces),)
+    sensors += () if tool_tracker is None else tool_tracker.sensors
     return PolicyContext(tuple(active_arms), scene, float(control_dt), Sensors(sensors), provider=PROVIDER,
                          allows_privileged=False)  # fmt: skip
 
@@ -157,6 +169,11 @@ def trial_context(shunt_od_m: float, control_dt: float, active_arms: tuple[str, 
 def _gauges(context: PolicyContext) -> list[GripForceGauge]:
     """The context's sensors that the runner feeds with each tick's arm states."""
     return [s.read for s in context.sensors if isinstance(s.read, GripForceGauge)]
+
+
+def _tool_tracker(context: PolicyContext) -> DvrkToolTracker | None:
+    """The context's tool tracker (the runner measures with it before the first tick), or None."""
+    return next((s.read.tracker for s in context.sensors if isinstance(s.read, TrackerReading)), None)
 
 
 class RecordingArm(Arm):
@@ -299,6 +316,7 @@ class Runner:
             raise RunnerError(f"a dVRK run uses no privileged sensor (the simulator's alone), and this context allows them "
                               f"({', '.join(context.sensors.privileged) or 'none given'}): build it with trial_context")  # fmt: skip
         self._gauges = _gauges(context)
+        self.tool_tracker = _tool_tracker(context)
         self.bench = bench  # a sim-server's bench, None on a robot
         self.episode: dict[str, Any] | None = None
         self.arms: dict[str, Arm] = {n: RecordingArm(a) if dry_run else a for n, a in arms.items()}
@@ -309,6 +327,7 @@ class Runner:
         self.ticks = 0
         self.stage = "dilation"
         self.estimate: RimEstimate | None = None
+        self.frame: RGBDFrame | None = None  # the one camera frame: the rim and the tools are measured in it
         self._sent_T: dict[str, np.ndarray | None] = {n: None for n in ARMS}
         self._sent_jaw: dict[str, float | None] = {n: None for n in ARMS}
         self._sent_at: dict[str, float] = {n: -math.inf for n in ARMS}
@@ -350,6 +369,7 @@ class Runner:
             wall_time_s=time.monotonic() - wall0,
             started_utc=started.isoformat(),
             estimate=None if self.estimate is None else estimate_record(self.estimate),
+            tool_tracking=None if self.tool_tracker is None or self.tool_tracker.result is None else self.tool_tracker.record(),
             refusals=[{"arm": r.arm, "command": r.command, "rule": r.rule, "detail": r.detail} for r in self.layer.refusals],
             # forwarded by the safety layer: to the robot, or to the recording arms of a dry run
             commands_forwarded={n: len(self.layer.sent(n)) for n in ARMS},
@@ -367,6 +387,7 @@ class Runner:
         states = self._states()
         T_world_tip = {n: self.calib.to_world(n, s.T_base_tip) for n, s in states.items()}
         jaws = {n: s.jaw for n, s in states.items()}
+        self._track_tools(T_world_tip, jaws)
         if not jaws["psm2"] < JAW_CLOSED_THRESHOLD:  # the env's trial starts with the shunt held
             raise RunnerError(
                 f"psm2's jaw is at {math.degrees(jaws['psm2']):.1f} deg, not closed (< {math.degrees(JAW_CLOSED_THRESHOLD):.0f} deg): "
@@ -464,7 +485,7 @@ class Runner:
     def _perceive(self) -> RimEstimate:
         frame = self.camera.capture()
         path = self.log.frame(frame)
-        rgbd = frame.to_rgbd(self.config.T_world_cam)
+        rgbd = self.frame = frame.to_rgbd(self.config.T_world_cam)
         fixed = self.config.fixed_points_world
         result = self.perception.run(rgbd, fixed, self.rng, p_world_roi=fixed.mean(axis=0))
         self.log.write(
@@ -479,6 +500,14 @@ class Runner:
             timings_s=result.timings_s,
         )
         return result.estimate
+
+    def _track_tools(self, T_world_tip: Mapping[str, np.ndarray], jaws: Mapping[str, float]) -> None:
+        """The tools in the rim's frame, once, before the arms move (a context with a tool tracker)."""
+        if self.tool_tracker is None:
+            return
+        start = time.perf_counter()
+        self.tool_tracker.measure(self.frame, T_world_tip, jaws)
+        self.log.write("tool_tracking", **self.tool_tracker.record(), time_s=time.perf_counter() - start)
 
     def _states(self) -> dict[str, ArmState]:
         return {n: self.layer.arm(n).state() for n in ARMS}

@@ -12,7 +12,11 @@ enable/home handshake, calibration, camera images, the safety layer, timing)
 is exercised end to end against a trial whose verdict is the simulator's own.
 
 Design: it wraps ``AVSI/ShuntInsertion-v0`` (oracle perception, for the env's
-own bookkeeping only: the runner perceives from the served images). Each arm's
+own bookkeeping only: the runner perceives from the served images). The camera
+is the paper's, cut to the workspace (``AVSIEnv.workspace_frame``: the rim and both
+tools, 870x563 px at the real sensor's density, clear PVC's depth failures on the
+shunt), so the runner finds the rim and tracks the tools in one frame, as on a
+robot; its calibration (``T_world_cam``) is exact. Each arm's
 base frame is placed somewhere in the world (:func:`base_frames`, deliberately
 not the identity) and every pose on the wire is in it. Each control tick
 (``control_dt``, at most as fast as real time) the latest commanded pose (``servo_cp`` or
@@ -142,7 +146,7 @@ class SimDvrk:
             n: _ArmServer(PsmModel(home_time_s=home_time_s, state=DISABLED), frames[n], np.linalg.inv(frames[n]), jaw_goal=sim.arms[n].jaw_set)
             for n in ARMS
         }
-        self.T_world_cam = self.base.perception_frame(self.camera_rng).T_world_cam
+        self.T_world_cam = self.base.workspace_frame(self.camera_rng).T_world_cam
         self.lock = threading.Lock()
         self.started = False
         self.steps, self.wall_started = 0, None
@@ -379,7 +383,7 @@ class SimDvrk:
                 last_frame = -math.inf  # the new scene's frame at once
             now = time.monotonic()
             if now - last_frame >= self.camera_period_s:
-                frame = self.base.perception_frame(self.camera_rng)
+                frame = self.base.workspace_frame(self.camera_rng)
                 stamp = rospy.Time.now()
                 h, w = frame.depth.shape
                 camera_pubs["rgb"].publish(encode_image(frame.rgb, "rgb8", stamp))

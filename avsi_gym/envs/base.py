@@ -32,7 +32,8 @@ from avsi_gym.motion import (
 from avsi_gym.outcome import shunt_enclosure
 from avsi_gym.perception.frames import RGBDFrame
 from avsi_gym.perception.oracle import OraclePerception, RimEstimate, observe_points
-from avsi_gym.perception.render import ROI_CAMERA, capture, depth_edges, structured_light_depth
+from avsi_gym.perception.render import ROI_CAMERA, capture, depth_edges, painted_rim, structured_light_depth
+from avsi_gym.perception.tool_camera import capture_tool_frame
 from avsi_gym.perception.tool import (
     JAW_CAMERA,
     TOOL_CAMERA,
@@ -47,7 +48,7 @@ from avsi_gym.envs.tool_tracking import TOOL_TRACKING_MODES, TrackedTools, track
 from avsi_gym.perception.tool_tracker import ShuntGraspEstimate
 from avsi_gym.policy_context import SIMULATOR_SENSORS, TRACKER_SENSORS, PolicyContext, Sensor, Sensors
 from avsi_gym.scene.shunt_grasp import ShuntGrasp
-from avsi_gym.scene.builder import camera_pose, vessel_frame
+from avsi_gym.scene.builder import WORKSPACE_CAMERA, camera_pose, vessel_frame, workspace_camera
 from avsi_gym.scene.spec import (
     DEG,
     MAX_RENDER_HEIGHT,
@@ -269,6 +270,25 @@ class AVSIEnv(gym.Env):
             rgb = rgb_sensor_noise(rgb, rng, RGB_SENSOR_SIGMA)
             depth = structured_light_depth(depth, rng, self.noise.depth_sigma)
         return RGBDFrame(rgb, depth, cap.K, cap.T_world_cam)
+
+    def workspace_frame(self, rng: np.random.Generator | None = None) -> RGBDFrame:
+        """What the paper's camera sees of the workspace, now: the rim and both tools at their
+        starts (``workspace_cam``, :func:`avsi_gym.scene.builder.workspace_camera`: 794x496 px at
+        the paper camera's 6.4 px/mm). RGB with sensor noise, structured-light depth with clear
+        PVC's failures on the shunt (:mod:`avsi_gym.perception.tool_camera`), the rim painted as in
+        :meth:`perception_frame`. ``avsi-dvrk sim-server`` serves it as its camera, so a dVRK run
+        perceives the rim and tracks the tools in one frame, as on a robot. Noise from ``rng``
+        (default: the env's generator); without noise, the depth's clear-PVC failures stay."""
+        if self.sim is None:
+            raise RuntimeError("call reset() before workspace_frame()")
+        rng = self.np_random if rng is None else rng
+        _, width, height = workspace_camera(self.scene)
+        renderer = self._get_renderer(WORKSPACE_CAMERA, height, width)
+        depth_sigma = self.noise.depth_sigma if self.noise.enabled else 0.0
+        paint = painted_rim(self.sim.model, self.sim.rim_points())
+        cap = capture_tool_frame(renderer, self.sim.model, self.sim.data, WORKSPACE_CAMERA, rng, depth_sigma, decorate=paint)
+        rgb = rgb_sensor_noise(cap.rgb, rng, RGB_SENSOR_SIGMA) if self.noise.enabled else cap.rgb
+        return RGBDFrame(rgb, cap.depth, cap.K, cap.T_world_cam)
 
     def measure_tool_offset(self, rng: np.random.Generator | None = None) -> ToolOffsetEstimate:
         """PSM2's calibration error (``p_actual - p_believed``, world, m) as the camera sees it.

@@ -211,3 +211,34 @@ def _crop_K(K: np.ndarray, x0: int, y0: int, scale: np.ndarray) -> np.ndarray:
     sx, sy = scale
     A = np.array([[sx, 0.0, sx * (0.5 - x0) - 0.5], [0.0, sy, sy * (0.5 - y0) - 0.5], [0.0, 0.0, 1.0]])
     return A @ K
+
+
+def rotate_view(frame: RGBDFrame, K_view: np.ndarray, R_world_view: np.ndarray, width: int, height: int) -> RGBDFrame:
+    """``frame`` as a camera at the same optical centre, turned to ``R_world_view`` (OpenCV axes)
+    with intrinsics ``K_view``, would see it: the envs' tool crops (``tool_cam``, ``jaw_cam``,
+    turned toward the tools) cut from a dVRK's one frame.
+
+    A view turned about the optical centre sees the same rays, so the warp is exact up to
+    resampling: the homography ``K_frame R_frame_view K_view^-1`` maps each output pixel to
+    the frame's, colour is sampled bilinearly, depth by nearest neighbour (no depth invented
+    between two surfaces) and then measured along the new optical axis (a point's ``z``
+    changes with the turn). Outside the frame: rgb 0, depth 0 (missing)."""
+    width, height = int(width), int(height)
+    if width < 1 or height < 1:
+        raise ValueError(f"the view must have a positive size, got {width}x{height}")
+    K_view = _check_K(K_view)
+    T_world_view = np.eye(4)
+    T_world_view[:3, :3], T_world_view[:3, 3] = R_world_view, frame.T_world_cam[:3, 3]
+    T_world_view = _check_T(T_world_view)
+    R_frame_view = frame.T_world_cam[:3, :3].T @ T_world_view[:3, :3]
+    H_view_to_frame = frame.K @ R_frame_view @ np.linalg.inv(K_view)
+    # WARP_INVERSE_MAP: the matrix maps output pixels to source pixels, as H does.
+    flags = cv2.WARP_INVERSE_MAP
+    rgb = cv2.warpPerspective(frame.rgb, H_view_to_frame, (width, height), flags=cv2.INTER_LINEAR | flags, borderValue=0)
+    depth = cv2.warpPerspective(frame.depth, H_view_to_frame, (width, height), flags=cv2.INTER_NEAREST | flags, borderValue=0)
+    # A ray of the view with z_view = 1 has z_frame = s: a depth z_frame along it is z_frame / s in the view.
+    u, v = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
+    rays_view = np.linalg.inv(K_view) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    s = (R_frame_view[2] @ rays_view).reshape(height, width)
+    depth = np.where(depth > 0, depth / np.maximum(s, 1e-9), 0.0).astype(np.float32)
+    return RGBDFrame(rgb, depth, K_view, T_world_view)

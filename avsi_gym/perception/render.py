@@ -91,6 +91,12 @@ def add_rim_band(scene: mujoco.MjvScene, rim_ring: np.ndarray, rgba: np.ndarray,
         scene.ngeom += 1
 
 
+def painted_rim(model: mujoco.MjModel, rim_ring: np.ndarray, appearance: Appearance = Appearance()) -> Callable[[mujoco.MjvScene], None]:
+    """A ``decorate`` for a capture of any camera: the rim's painted band under visible light."""
+    rgba = _band_colour(model, appearance.paint_tint)
+    return lambda scene: add_rim_band(scene, rim_ring, rgba)
+
+
 def _darken_for_uv(scene: mujoco.MjvScene, ambient: float) -> None:
     """Dim violet lamps, every surface dark: what a UV photograph looks like."""
     violet = np.array([0.55, 0.3, 1.0], dtype=np.float32)

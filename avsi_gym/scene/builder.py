@@ -87,23 +87,56 @@ def camera_pose(spec: SceneSpec) -> tuple[np.ndarray, np.ndarray]:
     return target + cam.distance * back, np.stack([x_axis, y_axis, back], axis=1)
 
 
-def shunt_start_centre(spec: SceneSpec) -> np.ndarray:
-    """Where the middle of the shunt's axis is, world frame, m, with PSM2 at its start position."""
+def shunt_centre(spec: SceneSpec, p_world_psm2: np.ndarray) -> np.ndarray:
+    """Where the middle of the shunt's axis is, world frame, m, with PSM2's tip at ``p_world_psm2``
+    in its start orientation (jaw pointing down)."""
     sh = spec.shunt
-    return np.asarray(spec.psm2.start_position) + np.array([0.0, 0.0, sh.grip_offset - 0.5 * sh.length])
+    return np.asarray(p_world_psm2, dtype=float) + np.array([0.0, 0.0, sh.grip_offset - 0.5 * sh.length])
+
+
+def jaw_centre(p_world_psm1: np.ndarray) -> np.ndarray:
+    """The middle of PSM1's open jaw and wrist (finger tips to wrist top), world frame, m, with
+    its tip at ``p_world_psm1`` in its start orientation."""
+    return np.asarray(p_world_psm1, dtype=float) + np.array([0.0, 0.0, 0.5 * (JAW_TOP - JAW_CENTRE_TO_TIPS)])
+
+
+def shunt_start_centre(spec: SceneSpec) -> np.ndarray:
+    """:func:`shunt_centre` with PSM2 at its start position."""
+    return shunt_centre(spec, spec.psm2.start_position)
 
 
 def jaw_start_centre(spec: SceneSpec) -> np.ndarray:
-    """The middle of PSM1's open jaw and wrist (finger tips to wrist top), world frame, m, with
-    PSM1 at its start position."""
-    return np.asarray(spec.psm1.start_position) + np.array([0.0, 0.0, 0.5 * (JAW_TOP - JAW_CENTRE_TO_TIPS)])
+    """:func:`jaw_centre` with PSM1 at its start position."""
+    return jaw_centre(spec.psm1.start_position)
 
 
-def crop_camera_pose(spec: SceneSpec, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+WORKSPACE_CAMERA = "workspace_cam"
+"""The paper's camera cut to the workspace (:func:`workspace_camera`): what ``avsi-dvrk sim-server``
+serves as its camera, the frame a dVRK run perceives the rim and tracks the tools in."""
+WORKSPACE_HALF_SIZE = (68.0e-3, 44.0e-3)
+"""Half the workspace frame's width and height at the rim's distance, m: PSM2's shunt and PSM1's
+jaw lie 40 and 35 mm to either side of the rim and 30 mm above it at their starts, and their 40 mm
+crops (turned toward them, so their corners reach further) must fit in with a few mm to spare."""
+
+
+def workspace_camera(spec: SceneSpec) -> tuple[float, int, int]:
+    """(fovy deg, width px, height px) of :data:`WORKSPACE_CAMERA`: the paper's camera, its axis
+    through the rim's centre, cut to 136 x 88 mm there at the paper's pixel density
+    (``CameraSpec.roi_px`` per ``roi_size``: 6.4 px/mm, the 1920x1200 sensor's at 0.5 m). A
+    centred cut of the sensor, so every pixel is one the real camera has."""
+    cam = spec.camera
+    px_per_m = cam.roi_px / cam.roi_size
+    width, height = (int(round(2.0 * half * px_per_m)) for half in WORKSPACE_HALF_SIZE)
+    fovy = math.degrees(2.0 * math.atan(0.5 * height / px_per_m / cam.distance))
+    return fovy, width, height
+
+
+def crop_camera_pose(spec: SceneSpec, target: np.ndarray, p_world_cam: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(p_world_cam, R_world_cam) of a crop of the paper's camera turned toward ``target``
     (world, m): ``tool_cam`` (the shunt at PSM2's start) and ``jaw_cam`` (PSM1's jaw at its
-    start). A crop of the same sensor; MuJoCo cameras look along -z."""
-    cam_pos, _ = camera_pose(spec)
+    start). A crop of the same sensor; MuJoCo cameras look along -z. ``p_world_cam``: the
+    camera's optical centre (default: the paper camera's; a dVRK's calibration gives its own)."""
+    cam_pos = camera_pose(spec)[0] if p_world_cam is None else np.asarray(p_world_cam, dtype=float)
     back = cam_pos - np.asarray(target, dtype=float)
     back /= np.linalg.norm(back)
     x_axis = np.cross([0.0, 0.0, 1.0], back)  # horizontal, like the paper camera's x
@@ -111,9 +144,10 @@ def crop_camera_pose(spec: SceneSpec, target: np.ndarray) -> tuple[np.ndarray, n
     return cam_pos, np.stack([x_axis, np.cross(back, x_axis), back], axis=1)
 
 
-def crop_camera_fovy_deg(spec: SceneSpec, target: np.ndarray) -> float:
+def crop_camera_fovy_deg(spec: SceneSpec, target: np.ndarray, p_world_cam: np.ndarray | None = None) -> float:
     """Field of view of a crop camera: a square of ``CameraSpec.roi_size`` at ``target``'s distance."""
-    distance = np.linalg.norm(camera_pose(spec)[0] - np.asarray(target, dtype=float))
+    cam_pos = camera_pose(spec)[0] if p_world_cam is None else np.asarray(p_world_cam, dtype=float)
+    distance = np.linalg.norm(cam_pos - np.asarray(target, dtype=float))
     return math.degrees(2.0 * math.atan(0.5 * spec.camera.roi_size / distance))
 
 
@@ -377,6 +411,7 @@ def build_mjcf(spec: SceneSpec, irregularity: RimIrregularity | None = None) -> 
     <geom name="table" type="plane" size="0.3 0.3 0.01" material="table" contype="1" conaffinity="1"/>
     <camera name="paper_cam" pos="{_fmt(cam_pos)}" xyaxes="{_fmt(cam_R[:, 0])} {_fmt(cam_R[:, 1])}" fovy="{cam.fovy:g}"/>
     <camera name="rim_cam" pos="{_fmt(cam_pos)}" xyaxes="{_fmt(cam_R[:, 0])} {_fmt(cam_R[:, 1])}" fovy="{cam.roi_fovy_deg:.6g}"/>
+    <camera name="{WORKSPACE_CAMERA}" pos="{_fmt(cam_pos)}" xyaxes="{_fmt(cam_R[:, 0])} {_fmt(cam_R[:, 1])}" fovy="{workspace_camera(spec)[0]:.6g}"/>
     {_crop_camera_xml("tool_cam", spec, shunt_start_centre(spec))}
     {_crop_camera_xml("jaw_cam", spec, jaw_start_centre(spec))}
     {vessel_bodies}

@@ -25,6 +25,7 @@ AVSI/ShuntInsertionResidual-v0:
     randomize: true
     grid_fraction: 0.5
     noise: true
+    tool_tracking: network  # both arms' calibration errors from the camera tool tracker (avsi_gym.envs.tool_tracking)
     reward_weights: {progress: 0.0, strain: 0.0, time: 0.0}  # success 10, slip 5
     alpha: [0.15, 0.15, 0.15, 0, 0, 0, 0, 0.15, 0.15, 0.15, 0, 0, 0, 0]  # PSM1 and PSM2 x, y, z (3.75 mm/s each)
     compact_action: true
