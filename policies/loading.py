@@ -88,9 +88,9 @@ def load_policy(path_or_name: str | Path, env: PolicyContext | gym.Env, config: 
         return ScriptedPolicy.for_env(env, replace(config, frame=frame) if config else controller_config(name))
     if name in TRACKED_CONTROLLERS:
         base = TRACKED_CONTROLLERS[name]
-        cfg = replace(config, frame=CONTROLLERS[base]) if config else controller_config(base)
+        cfg = replace(config or controller_config(base), frame=CONTROLLERS[base], tracked=True)
         try:
-            return ScriptedPolicy.for_env(env, cfg, tracked=True)
+            return ScriptedPolicy.for_env(env, cfg)
         except ValueError as exc:
             raise PolicyLoadError(f"{name}: {exc}") from None
     if name.startswith(DEMO_PREFIX):

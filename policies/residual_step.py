@@ -202,7 +202,10 @@ class ResidualStep:
 
     def set_config(self, config: ScriptedConfig) -> None:
         """Correct a controller of this tuning from the next episode on (Table I's ablations)."""
-        self.scripted = ScriptedPolicy.for_env(self.context, config)
+        try:
+            self.scripted = ScriptedPolicy.for_env(self.context, config)
+        except ValueError as exc:  # a tracked controller without the camera tool tracker
+            raise MissingSensor(f"{self.source}: its controller is tracked: {exc}") from None
 
     @property
     def privileged_sensors(self) -> tuple[str, ...]:

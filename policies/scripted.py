@@ -121,6 +121,10 @@ class ScriptedConfig:
     """PSM1 gives back this fraction of its pull while PSM2 straightens..."""
     relax_lift: float = 3.0 * MM
     """...and rises this much, releasing some tension (the paper's step 5)."""
+    tracked: bool = False
+    """Correct the insertion by where the camera tool tracker finds the shunt in PSM2's jaw (the
+    context's ``shunt_grasp`` sensor, which must not be privileged): ``scripted-tracked``, and a
+    residual whose controller is tracked. Off: the shunt is taken to sit where it was placed."""
 
     def __post_init__(self) -> None:
         if self.frame not in FRAMES:
@@ -220,16 +224,16 @@ class ScriptedPolicy:
         self._sequencers: list[PhaseSequencer | None] = []
 
     @classmethod
-    def for_env(cls, env: PolicyContext | gym.Env, config: ScriptedConfig | None = None,
-                tracked: bool = False) -> ScriptedPolicy:  # fmt: skip
+    def for_env(cls, env: PolicyContext | gym.Env, config: ScriptedConfig | None = None) -> ScriptedPolicy:
         """The controller for a context (``avsi_gym.policy_context``), or for an env's own: its
-        driven arms, the scene it plans with and its control period. With ``tracked`` it corrects
-        the insertion by where the camera tool tracker finds the shunt in PSM2's jaw (the context's
-        ``shunt_grasp``, which must not be privileged: an env with ``tool_tracking="network"``);
-        ValueError if the context has no such sensor."""
+        driven arms, the scene it plans with and its control period. A ``config.tracked`` one
+        corrects the insertion by where the camera tool tracker finds the shunt in PSM2's jaw (the
+        context's ``shunt_grasp``, which must not be privileged: an env with
+        ``tool_tracking="network"``, a dVRK run's); ValueError if the context has no such sensor."""
         context = policy_context(env)
+        config = config or ScriptedConfig()
         reader = None
-        if tracked:
+        if config.tracked:
             if "shunt_grasp" not in context.sensors or context.sensors["shunt_grasp"].privileged:
                 raise ValueError(f"the tracked controller reads the camera tool tracker's shunt_grasp, which "
                                  f"{context.provider} does not provide (an env gives it with tool_tracking='network', "

@@ -289,3 +289,24 @@ def test_the_envs_tracker_measures_both_arms_and_the_shunt_once_per_episode_as_s
         env.close()
     assert np.array_equal(measured[0][0], measured[1][0]) and np.array_equal(measured[0][1], measured[1][1])
     assert measured[0][2] == measured[1][2]
+
+
+def test_a_residual_on_a_tracked_controller_needs_the_tracker_and_records_it() -> None:
+    """``scripted_config.tracked``: the residual's controller corrects by the tracked placement, as
+    scripted-tracked does; the spec round-trips it, and a context without the tracker refuses it."""
+    from policies.residual_spec import ResidualSpec
+    from policies.residual_step import MissingSensor, ResidualStep
+    from policies.scripted import ScriptedConfig
+
+    spec = ResidualSpec.from_options("full", scripted_config={"frame": "rim", "tracked": True}, observe_tool_offset=True)
+    assert spec.scripted_config == ScriptedConfig(frame="rim", tracked=True)
+    assert ResidualSpec.from_json(spec.to_json()) == spec
+    env = make_env(Cell("dilation_screw", 0, 8), perception="oracle")
+    with pytest.raises(MissingSensor, match="its controller is tracked.*tool_tracking='network'"):
+        ResidualStep(spec, env)
+    env.close()
+    env = make_env(Cell("dilation_screw", 0, 8), perception="oracle", tool_tracking="network")
+    step = ResidualStep(spec, env)
+    assert step.scripted.shunt_grasp == env.unwrapped.policy_context().sensors["shunt_grasp"]  # the tracker's, not privileged
+    assert step.privileged_sensors == ()
+    env.close()
