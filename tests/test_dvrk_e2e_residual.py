@@ -14,7 +14,7 @@ from dvrk_harness import REPO, restore_sigint
 
 from test_dvrk_e2e import RUN_TIMEOUT_S, _events
 
-SEEDS = {8: 1, 14: 3}
+SEEDS = {8: 1, 14: 4}
 """Per shunt size, an episode the residual completes in the env (0 deg; the server's ``--seed``)."""
 
 

@@ -757,7 +757,9 @@ def test_each_shipped_models_recipe_builds_its_env_and_model_and_its_metadata_sa
     hp = train_residual.load_hyperparams("sac", env_id, path)
     meta = json.loads(SHIPPED_MODELS[name].with_suffix(".json").read_text())
     assert meta["env_id"] == env_id and meta["recipe"].startswith(f"train/hyperparams/{name}.yml:")
-    assert {k: v for k, v in hp.env_kwargs.items() if k != "scripted_config"} == meta["env_kwargs"]
+    # scripted_config: older metadata leave it out (the legacy frame); the specs below compare it.
+    assert ({k: v for k, v in hp.env_kwargs.items() if k != "scripted_config"}
+            == {k: v for k, v in meta["env_kwargs"].items() if k != "scripted_config"})  # fmt: skip
     assert ResidualSpec.from_recipe(env_id, hp.env_kwargs) == ResidualSpec.from_json(meta)
     assert meta["timesteps"] == hp.avsi["checkpoint_freq"] and len(meta["seeds"]) == hp.avsi["eval_episodes"]
     assert f"model_{meta['timesteps']}_steps.zip" in meta["recipe"]
