@@ -129,11 +129,14 @@ def _track_workspace(base, actual: mujoco.MjData, rng: np.random.Generator, epis
                                  decorate=painted_rim(sim.model, sim.rim_points()))  # fmt: skip
     frame = RGBDFrame(rgb_sensor_noise(cap.rgb, rng, RGB_SENSOR_SIGMA), cap.depth, cap.K, cap.T_world_cam)
     tracker = DvrkToolTracker(base.scene)
-    tracker.warm_up()  # a run compiles its model and loads the network before the trial
-    t0 = time.perf_counter()
-    tracked = tracker.measure(frame, {n: sim.tip_pose(n) for n in ("psm1", "psm2")},
-                                                  {n: sim.jaw_angle(n) for n in ("psm1", "psm2")})  # fmt: skip
-    episode.times_ms[WORKSPACE_CAMERA] = 1e3 * (time.perf_counter() - t0)
+    tracker.warm_up()  # a run compiles its model, makes its renderer and loads the network before the trial
+    try:
+        t0 = time.perf_counter()
+        tracked = tracker.measure(frame, {n: sim.tip_pose(n) for n in ("psm1", "psm2")},
+                                  {n: sim.jaw_angle(n) for n in ("psm1", "psm2")})  # fmt: skip
+        episode.times_ms[WORKSPACE_CAMERA] = 1e3 * (time.perf_counter() - t0)
+    finally:
+        tracker.close()
     return {"psm1": tracked.psm1, "psm2": tracked.psm2}, tracked.shunt_grasp
 
 

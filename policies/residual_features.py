@@ -167,8 +167,10 @@ def included(spec: ResidualSpec) -> tuple[Feature, ...]:
 
 
 def sensors_needed(spec: ResidualSpec) -> tuple[str, ...]:
-    """The sensor names ``spec``'s observation reads, in feature order (what its context must provide)."""
-    return tuple(f.sensor for f in included(spec) if f.sensor)
+    """The sensor names ``spec``'s observation reads, in feature order, then ``shunt_grasp`` when
+    its controller is tracked (what its context must provide)."""
+    observed = tuple(f.sensor for f in included(spec) if f.sensor)
+    return observed + (("shunt_grasp",) if spec.scripted_config.tracked else ())
 
 
 def privileged_in_simulator(spec: ResidualSpec) -> tuple[str, ...]:

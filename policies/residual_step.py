@@ -211,7 +211,8 @@ class ResidualStep:
     def privileged_sensors(self) -> tuple[str, ...]:
         """The sensors this step reads that its context provides by a privileged implementation
         (empty: nothing it observes is the simulator's alone)."""
-        return self.context.privileged_among(s.name for s in self.sensors.values())
+        observed = self.context.privileged_among(s.name for s in self.sensors.values())
+        return observed + tuple(n for n in self.scripted.privileged_sensors if n not in observed)
 
     @property
     def acting(self) -> bool:

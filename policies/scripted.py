@@ -227,23 +227,27 @@ class ScriptedPolicy:
     def for_env(cls, env: PolicyContext | gym.Env, config: ScriptedConfig | None = None) -> ScriptedPolicy:
         """The controller for a context (``avsi_gym.policy_context``), or for an env's own: its
         driven arms, the scene it plans with and its control period. A ``config.tracked`` one
-        corrects the insertion by where the camera tool tracker finds the shunt in PSM2's jaw (the
-        context's ``shunt_grasp``, which must not be privileged: an env with
-        ``tool_tracking="network"``, a dVRK run's); ValueError if the context has no such sensor."""
+        corrects the insertion by where the context's ``shunt_grasp`` sensor finds the shunt in
+        PSM2's jaw: the camera tool tracker's (an env with ``tool_tracking="network"``, a dVRK
+        run's), or in an env with the default ``tool_tracking="renderer"`` the simulator's own
+        placement, privileged (then :attr:`privileged_sensors` says so). ValueError if the context
+        has no ``shunt_grasp``."""
         context = policy_context(env)
         config = config or ScriptedConfig()
         reader = None
         if config.tracked:
-            if "shunt_grasp" not in context.sensors or context.sensors["shunt_grasp"].privileged:
-                raise ValueError(f"the tracked controller reads the camera tool tracker's shunt_grasp, which "
-                                 f"{context.provider} does not provide (an env gives it with tool_tracking='network', "
-                                 f"a dVRK run's context with a DvrkToolTracker)")  # fmt: skip
+            if "shunt_grasp" not in context.sensors:
+                raise ValueError(f"the tracked controller reads the shunt's placement in PSM2's jaw (shunt_grasp), which "
+                                 f"{context.provider} does not provide (the camera tool tracker measures it: an env's "
+                                 f"tool_tracking='network', a dVRK run's DvrkToolTracker)")  # fmt: skip
             reader = context.sensors["shunt_grasp"]
         return cls(config, context.arms, context.scene, context.control_dt, reader)
 
-    privileged_sensors: tuple[str, ...] = ()
-    """The privileged sensors it reads: none (it sees the observation and, tracked, the camera tool
-    tracker's ``shunt_grasp``)."""
+    @property
+    def privileged_sensors(self) -> tuple[str, ...]:
+        """The privileged sensors it reads: none, or the simulator's own ``shunt_grasp`` when a
+        tracked controller is built for an env without the camera tool tracker."""
+        return ("shunt_grasp",) if getattr(self.shunt_grasp, "privileged", False) else ()
 
     # ------------------------------------------------------------------- plan
     def plan(self, obs: np.ndarray) -> PhaseSequencer:

@@ -20,7 +20,8 @@ SHIPPED_MODELS: dict[str, Path] = {
 from ``policies.demonstrations``' rule ``slack_and_arm_offsets`` on the whole task (both arms' paths
 moved by minus their calibration errors as the camera tool tracker measures them,
 ``observe_tool_offset`` and ``observe_jaw_offset``, and the slack for a wide shunt's screw on PSM1's
-path; dilation + screw only, ``act_in``; README "Policies"), and ``residual_v3``, cloned from
+path; dilation + screw only, ``act_in``; its controller corrects by the tracked shunt placement;
+README "Policies"), and ``residual_v3``, cloned from
 ``slack_for_wide_screw`` (PSM1's path, the controller's plan observed)."""
 DVRK_MODELS = ("residual", "residual_v3")
 """The shipped models a dVRK can run: they observe what its arms and camera measure (``residual``

@@ -101,9 +101,11 @@ def test_which_sensors_a_model_needs_and_which_of_them_are_privileged_can_be_ask
     for name in SHIPPED_MODELS:
         policy = load_policy(name, env)
         needed = features.sensors_needed(policy.spec)
-        assert set(needed) == {s.name for s in policy.step.sensors.values()}
+        controller = ("shunt_grasp",) if policy.spec.scripted_config.tracked else ()  # read by its tracked controller
+        assert set(needed) == {s.name for s in policy.step.sensors.values()} | set(controller)
         assert policy.privileged_sensors == features.privileged_in_simulator(policy.spec)
-    assert load_policy("residual", env).privileged_sensors == ("tool_offset", "jaw_offset")  # the renderer's
+    # the renderer's offsets, and the simulator's own placement for its tracked controller
+    assert load_policy("residual", env).privileged_sensors == ("tool_offset", "jaw_offset", "shunt_grasp")
     tracked = gym.make("AVSI/ShuntInsertion-v0", **ORACLE, tool_tracking="network")
     assert load_policy("residual", tracked).privileged_sensors == ()  # the same sensors from the camera tool tracker
     # avsi-dvrk run's help names the models a dVRK can run: each loads for a dVRK run's context.
@@ -145,7 +147,7 @@ def test_the_shipped_models_metadata_say_which_sensors_they_need_without_an_env(
     for name, path in SHIPPED_MODELS.items():
         meta = read_metadata(path)
         spec = ResidualSpec.from_json(meta, str(path))
-        assert features.privileged_in_simulator(spec) == (("tool_offset", "jaw_offset") if name == "residual" else ())
+        assert features.privileged_in_simulator(spec) == (("tool_offset", "jaw_offset", "shunt_grasp") if name == "residual" else ())
 
 
 def test_policies_and_deploy_read_no_env_internals():

@@ -262,8 +262,10 @@ def test_the_tracked_controller_needs_the_tracker_and_the_robot_preset_hands_the
     with pytest.raises(ValueError, match="unknown preset 'lab'"):
         env_options("scripted", "lab")
     env = make_env(Cell("dilation_screw", 0, 8), perception="oracle")
+    # Without the camera tool tracker the env's shunt_grasp is the simulator's own placement: an oracle, privileged.
+    assert load_policy("scripted-tracked", env).privileged_sensors == ("shunt_grasp",)
     with pytest.raises(PolicyLoadError, match="tool_tracking='network'"):
-        load_policy("scripted-tracked", env)
+        load_policy("scripted-tracked", env.unwrapped.policy_context(privileged=False))
     env.close()
     env = make_env(Cell("dilation_screw", 0, 8), perception="oracle", tool_tracking="network")
     assert load_policy("scripted-tracked", env).shunt_grasp is not None
@@ -294,6 +296,8 @@ def test_the_envs_tracker_measures_both_arms_and_the_shunt_once_per_episode_as_s
 def test_a_residual_on_a_tracked_controller_needs_the_tracker_and_records_it() -> None:
     """``scripted_config.tracked``: the residual's controller corrects by the tracked placement, as
     scripted-tracked does; the spec round-trips it, and a context without the tracker refuses it."""
+    from dataclasses import replace
+
     from policies.residual_spec import ResidualSpec
     from policies.residual_step import MissingSensor, ResidualStep
     from policies.scripted import ScriptedConfig
@@ -302,8 +306,9 @@ def test_a_residual_on_a_tracked_controller_needs_the_tracker_and_records_it() -
     assert spec.scripted_config == ScriptedConfig(frame="rim", tracked=True)
     assert ResidualSpec.from_json(spec.to_json()) == spec
     env = make_env(Cell("dilation_screw", 0, 8), perception="oracle")
+    assert ResidualStep(spec, env).privileged_sensors == ("tool_offset", "shunt_grasp")  # the renderer's, the simulator's
     with pytest.raises(MissingSensor, match="its controller is tracked.*tool_tracking='network'"):
-        ResidualStep(spec, env)
+        ResidualStep(replace(spec, observe=()), env.unwrapped.policy_context(privileged=False))
     env.close()
     env = make_env(Cell("dilation_screw", 0, 8), perception="oracle", tool_tracking="network")
     step = ResidualStep(spec, env)

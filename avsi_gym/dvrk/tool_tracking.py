@@ -104,6 +104,7 @@ class DvrkToolTracker:
         self.failure: str | None = None
         """Why the last :meth:`measure` could not track (the sensors then read ``found`` False), or None."""
         self._sim: AVSISim | None = None
+        self._tracker: ToolTracker | None = None  # its renderer takes a few hundred ms to make: made once
         self.sensors = tuple(Sensor(TRACKER_SENSORS[name], TrackerReading(self, part)) for name, part in SENSOR_PARTS.items())
         """The sensors ``tool_offset``, ``jaw_offset`` and ``shunt_grasp`` (a context provides them)."""
 
@@ -118,11 +119,23 @@ class DvrkToolTracker:
             self._sim = AVSISim(self.scene)
         return self._sim
 
+    def _render_and_compare(self) -> ToolTracker:
+        if self._tracker is None:
+            px = self.scene.camera.roi_px
+            self._tracker = ToolTracker(self._model().model, px, px)
+        return self._tracker
+
     def warm_up(self) -> None:
-        """Compile the arms' model and load the tool network now (otherwise the first
-        :meth:`measure` does: about a second)."""
-        self._model()
+        """Compile the arms' model, make its renderer and load the tool network now (otherwise the
+        first :meth:`measure` does: about a second)."""
+        self._render_and_compare()
         tool_segmenter()
+
+    def close(self) -> None:
+        """Free the renderer (a later :meth:`measure` makes a new one)."""
+        if self._tracker is not None:
+            self._tracker.close()
+            self._tracker = None
 
     def crops(self, frame: RGBDFrame, T_world_tip: Mapping[str, np.ndarray], jaws: Mapping[str, float]) -> tuple[dict[str, RGBDFrame], mujoco.MjData]:
         """The frame cut into ``jaw_cam`` and ``tool_cam`` around the tools where the arms report
@@ -149,15 +162,11 @@ class DvrkToolTracker:
             self.failure, self.result = f"the tools' crops could not be cut from the frame: {exc}", NOT_TRACKED
             LOG.warning(self.failure)
             return self.result
-        px = self.scene.camera.roi_px
         segmenter = tool_segmenter()
         frames = {cam: ToolFrame(segmenter.predict_labels(v.rgb), v.depth, cam) for cam, v in views.items()}
-        tracker = ToolTracker(self._model().model, px, px)
-        try:
-            psm1 = tracker.psm1(frames[JAW_CAMERA], believed)
-            psm2, grasp = tracker.psm2(frames[TOOL_CAMERA], believed)
-        finally:
-            tracker.close()
+        tracker = self._render_and_compare()
+        psm1 = tracker.psm1(frames[JAW_CAMERA], believed)
+        psm2, grasp = tracker.psm2(frames[TOOL_CAMERA], believed)
         self.result = TrackedTools(psm1, psm2, grasp)
         missing = [name for name, found in (("PSM1's jaw", psm1.found), ("PSM2's wrist", psm2.found), ("the shunt", grasp.found)) if not found]
         self.failure = f"not found in the frame: {', '.join(missing)}" if missing else None

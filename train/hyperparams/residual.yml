@@ -1,31 +1,32 @@
-# Recipe of the shipped model `residual` (policies/weights/residual.zip; README, "Residual RL"):
-# SAC's actor cloned from the rule slack_and_arm_offsets (policies/demonstrations.py), on the whole
-# task (dilation and insertion), driving both arms' world x, y and z (alpha 0.15 each), with both
-# arms' calibration errors as the camera measures them observed (observe_tool_offset: PSM2's at
-# reset; observe_jaw_offset: PSM1's, by its jaw at the start); dilation + screw episodes only (act_in):
+# Recipe of the shipped model `residual` (policies/weights/residual.zip; README, "Policies"): SAC's
+# actor cloned from the rule slack_and_arm_offsets (policies/demonstrations.py), on the whole task
+# (dilation and insertion), driving both arms' world x, y and z (alpha 0.15 each), with both arms'
+# calibration errors from the camera tool tracker observed (observe_tool_offset, observe_jaw_offset;
+# tool_tracking: network), on the rim-frame controller corrected by the tracked shunt placement
+# (scripted_config tracked), trained on hand-offs (shunt_grasp: handoff); dilation + screw only (act_in):
 #   avsi-train residual --env AVSI/ShuntInsertionResidual-v0 --algo sac --n-envs 2 --seed 0 --timesteps 80000 \
 #       --hyperparams train/hyperparams/residual.yml --out runs/residual
 #   cp runs/residual/checkpoints/model_40000_steps.zip policies/weights/residual.zip
 #   cp runs/residual/best_model.json policies/weights/residual.json
 # The shipped file is the 40,000-step checkpoint: the clone after the critic's warm-up, before any
-# SAC update (the run was stopped by SIGTERM after that evaluation). It was made as experiment
-# sac_arm_offsets_demo (record: docs/history/residual/experiments/sac_arm_offsets_demo/), with the file
-# then named residual_arm_sac.zip; its metadata (residual.json) holds this file's env_kwargs.
-# Why: PSM1's calibration error moves its grasp off the point the camera chose; with it set to 0 the
-# previous model had 96 of 100 dev trials at 0 deg / 14 mm against 92, and the same taken out only
-# once the insertion starts had 91 (policies.demonstrations.SlackAndArmOffsets).
+# SAC update (the run was stopped by SIGTERM after that evaluation). It was made as runs/residual_handoff
+# from this file, then named residual_handoff.yml, and shipped by the rule written before it was trained
+# (docs/table1/DECIDED_BEFORE_residual_handoff.txt; docs/tool_tracking.md, "The shipped residual").
+# The model before it, the same recipe without the tracked controller and the hand-offs, is in git
+# history (commit ac7e00f).
 
 AVSI/ShuntInsertionResidual-v0:
   n_timesteps: !!float 8e4
   policy: MlpPolicy
   n_envs: 2
   env_kwargs:
-    scripted_config: {frame: rim}  # trained on the rim-frame controller (scripted-rim), as every model before the paper's controller
+    scripted_config: {frame: rim, tracked: true}  # the rim-frame controller, corrected by the tracked shunt placement
     perception: unet
     randomize: true
     grid_fraction: 0.5
     noise: true
-    tool_tracking: network  # both arms' calibration errors from the camera tool tracker (avsi_gym.envs.tool_tracking)
+    tool_tracking: network  # both arms' calibration errors and the shunt's placement from the camera tool tracker
+    shunt_grasp: handoff  # the shunt placed in PSM2's jaw as a hand-off leaves it (Table I's robot preset)
     reward_weights: {progress: 0.0, strain: 0.0, time: 0.0}  # success 10, slip 5
     alpha: [0.15, 0.15, 0.15, 0, 0, 0, 0, 0.15, 0.15, 0.15, 0, 0, 0, 0]  # PSM1 and PSM2 x, y, z (3.75 mm/s each)
     compact_action: true
