@@ -43,15 +43,15 @@ from tqdm import tqdm
 
 from avsi_gym.cli import positive_int
 from avsi_gym.camera import rgb_sensor_noise
-from avsi_gym.envs.base import RGB_SENSOR_SIGMA
 from avsi_gym.dvrk.tool_tracking import DvrkToolTracker
+from avsi_gym.envs.base import RGB_SENSOR_SIGMA
 from avsi_gym.envs.tool_tracking import believed_scene
 from avsi_gym.perception.frames import RGBDFrame
 from avsi_gym.perception.render import painted_rim
-from avsi_gym.scene.builder import WORKSPACE_CAMERA, workspace_camera
 from avsi_gym.perception.tool import JAW_CAMERA, TOOL_CAMERA
 from avsi_gym.perception.tool_camera import capture_tool_frame
 from avsi_gym.perception.tool_tracker import ToolFrame, ToolTracker
+from avsi_gym.scene.builder import WORKSPACE_CAMERA, workspace_camera
 from avsi_gym.scene.shunt_grasp import ShuntGrasp, body_pose, place_shunt
 from eval.trial import TABLE1_CELLS, make_env
 
@@ -119,6 +119,29 @@ class LabelSource:
         return self.segmenter.predict_labels(rgb_sensor_noise(capture.rgb, rng, RGB_SENSOR_SIGMA))
 
 
+def _track_crops(base, actual: mujoco.MjData, believed: mujoco.MjData, rng: np.random.Generator,
+                 labels: LabelSource, episode: Episode):  # fmt: skip
+    """The envs' path: each crop rendered around its tool as the camera gives it, and tracked."""
+    sim = base.sim
+    px = base.scene.camera.roi_px
+    estimates = {}
+    with mujoco.Renderer(sim.model, px, px) as renderer:
+        tracker = ToolTracker(sim.model, px, px)
+        try:
+            for arm, camera in (("psm1", JAW_CAMERA), ("psm2", TOOL_CAMERA)):
+                cap = capture_tool_frame(renderer, sim.model, actual, camera, rng, base.noise.depth_sigma)
+                t0 = time.perf_counter()
+                frame = ToolFrame(labels(cap, rng), cap.depth, camera)
+                if arm == "psm1":
+                    estimates[arm] = tracker.psm1(frame, believed)
+                else:
+                    estimates[arm], placement = tracker.psm2(frame, believed)
+                episode.times_ms[camera] = 1e3 * (time.perf_counter() - t0)
+        finally:
+            tracker.close()
+    return estimates, placement
+
+
 def _track_workspace(base, actual: mujoco.MjData, rng: np.random.Generator, episode: Episode):
     """A dVRK run's path: the workspace frame of the scene ``actual`` as the camera gives it, cut
     into the crops and tracked from the arms' measured poses (:class:`DvrkToolTracker`)."""
@@ -154,42 +177,26 @@ def run_episode(index: int, seed: int, labels: LabelSource, grasp_mode: str, fra
         place_shunt(sim.model, actual, grasp)
         mujoco.mj_kinematics(sim.model, actual)
         believed = believed_scene(sim, sim.data)
-        px = base.scene.camera.roi_px
         episode = Episode(seed)
-        renderer = mujoco.Renderer(sim.model, px, px)
-        tracker = ToolTracker(sim.model, px, px)
-        try:
-            if frames == "workspace":
-                estimates, placement = _track_workspace(base, actual, rng, episode)
-            else:
-                estimates = {}
-                for arm, camera in (("psm1", JAW_CAMERA), ("psm2", TOOL_CAMERA)):
-                    cap = capture_tool_frame(renderer, sim.model, actual, camera, rng, base.noise.depth_sigma)
-                    t0 = time.perf_counter()
-                    frame = ToolFrame(labels(cap, rng), cap.depth, camera)
-                    if arm == "psm1":
-                        estimates[arm] = tracker.psm1(frame, believed)
-                    else:
-                        estimates[arm], placement = tracker.psm2(frame, believed)
-                    episode.times_ms[camera] = 1e3 * (time.perf_counter() - t0)
-            for arm, estimate in estimates.items():
-                truth = sim.arms[arm].calibration_offset
-                episode.errors[f"{arm}_mm"] = 1e3 * float(np.linalg.norm(estimate.offset - truth)) if estimate.found else None
-            estimate = estimates["psm2"]
-            found = estimate.found and placement.found
-            shunt = _shunt_errors(sim, believed, estimate.offset, placement.grasp, body_pose(actual, sim.model.body("shunt").id))
-            episode.errors.update({k: (v if found else None) for k, v in shunt.items()})
-            for name, value in (("slide_mm", 1e3 * (placement.grasp.along_m - grasp.along_m)),
-                                ("shift_mm", 1e3 * (placement.grasp.across_m - grasp.across_m)),
-                                ("tilt_deg", np.degrees(placement.grasp.tilt_rad - grasp.tilt_rad))):  # fmt: skip
-                episode.errors[name] = abs(float(value)) if found else None
-            for arm, measure in (("psm1", base.measure_jaw_offset), ("psm2", base.measure_tool_offset)):
-                today = measure(np.random.default_rng(seed))
-                error = 1e3 * float(np.linalg.norm(today.offset - sim.arms[arm].calibration_offset))
-                episode.errors[f"{arm}_mm_today"] = error if today.found else None
-        finally:
-            tracker.close()
-            renderer.close()
+        if frames == "workspace":
+            estimates, placement = _track_workspace(base, actual, rng, episode)
+        else:
+            estimates, placement = _track_crops(base, actual, believed, rng, labels, episode)
+        for arm, estimate in estimates.items():
+            truth = sim.arms[arm].calibration_offset
+            episode.errors[f"{arm}_mm"] = 1e3 * float(np.linalg.norm(estimate.offset - truth)) if estimate.found else None
+        estimate = estimates["psm2"]
+        found = estimate.found and placement.found
+        shunt = _shunt_errors(sim, believed, estimate.offset, placement.grasp, body_pose(actual, sim.model.body("shunt").id))
+        episode.errors.update({k: (v if found else None) for k, v in shunt.items()})
+        for name, value in (("slide_mm", 1e3 * (placement.grasp.along_m - grasp.along_m)),
+                            ("shift_mm", 1e3 * (placement.grasp.across_m - grasp.across_m)),
+                            ("tilt_deg", np.degrees(placement.grasp.tilt_rad - grasp.tilt_rad))):  # fmt: skip
+            episode.errors[name] = abs(float(value)) if found else None
+        for arm, measure in (("psm1", base.measure_jaw_offset), ("psm2", base.measure_tool_offset)):
+            today = measure(np.random.default_rng(seed))
+            error = 1e3 * float(np.linalg.norm(today.offset - sim.arms[arm].calibration_offset))
+            episode.errors[f"{arm}_mm_today"] = error if today.found else None
         return episode
     finally:
         env.close()

@@ -117,6 +117,8 @@ def make_policy(policy: str, env, experiment: str):
 PRESETS: dict[str, dict[str, str]] = {"paper": {}, "robot": {"shunt_grasp": "handoff"}}
 """Env options of each Table I preset: ``paper`` the paper's conditions; ``robot`` the shunt placed in
 PSM2's jaw as a hand-off leaves it, unknown to the controller (``docs/tool_tracking.md``)."""
+
+
 def env_options(policy: str, preset: str = "paper") -> dict[str, str]:
     """The env options of a trial of ``policy`` under ``preset``, with those its sensors need
     (``policies.loading.sensing_options``: the tracked controller's and a model's camera tool

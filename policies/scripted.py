@@ -122,9 +122,10 @@ class ScriptedConfig:
     relax_lift: float = 3.0 * MM
     """...and rises this much, releasing some tension (the paper's step 5)."""
     tracked: bool = False
-    """Correct the insertion by where the camera tool tracker finds the shunt in PSM2's jaw (the
-    context's ``shunt_grasp`` sensor, which must not be privileged): ``scripted-tracked``, and a
-    residual whose controller is tracked. Off: the shunt is taken to sit where it was placed."""
+    """Correct the insertion by where the context's ``shunt_grasp`` sensor finds the shunt in PSM2's
+    jaw (the camera tool tracker's; in an env without it, the simulator's, privileged):
+    ``scripted-tracked``, and a residual whose controller is tracked. Off: the shunt is taken to
+    sit where it was placed."""
 
     def __post_init__(self) -> None:
         if self.frame not in FRAMES:

@@ -8,6 +8,8 @@ import subprocess
 import pytest
 from dvrk_harness import HOST, Ros, free_port, kill, ros_env
 
+import avsi_gym  # noqa: F401  (before any test module imports mujoco: it sets MUJOCO_GL to egl when unset)
+
 
 @pytest.fixture(autouse=True)
 def run_signing_key(tmp_path_factory, monkeypatch):

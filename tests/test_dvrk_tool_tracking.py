@@ -8,11 +8,12 @@ from __future__ import annotations
 import json
 import time
 
-import avsi_gym  # noqa: F401, I001  (first: registers the env ids and sets MUJOCO_GL before mujoco is imported)
 import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
+
+import avsi_gym  # noqa: F401  (registers the env ids)
 from avsi_gym.camera import camera_extrinsics, camera_intrinsics
 from avsi_gym.dvrk.arm import ENABLED, Arm, ArmState
 from avsi_gym.dvrk.camera import Camera, CameraFrame

@@ -273,7 +273,7 @@ class AVSIEnv(gym.Env):
 
     def workspace_frame(self, rng: np.random.Generator | None = None) -> RGBDFrame:
         """What the paper's camera sees of the workspace, now: the rim and both tools at their
-        starts (``workspace_cam``, :func:`avsi_gym.scene.builder.workspace_camera`: 794x496 px at
+        starts (``workspace_cam``, :func:`avsi_gym.scene.builder.workspace_camera`: 870x563 px at
         the paper camera's 6.4 px/mm). RGB with sensor noise, structured-light depth with clear
         PVC's failures on the shunt (:mod:`avsi_gym.perception.tool_camera`), the rim painted as in
         :meth:`perception_frame`. ``avsi-dvrk sim-server`` serves it as its camera, so a dVRK run

@@ -233,9 +233,8 @@ def rotate_view(frame: RGBDFrame, K_view: np.ndarray, R_world_view: np.ndarray, 
     R_frame_view = frame.T_world_cam[:3, :3].T @ T_world_view[:3, :3]
     H_view_to_frame = frame.K @ R_frame_view @ np.linalg.inv(K_view)
     # WARP_INVERSE_MAP: the matrix maps output pixels to source pixels, as H does.
-    flags = cv2.WARP_INVERSE_MAP
-    rgb = cv2.warpPerspective(frame.rgb, H_view_to_frame, (width, height), flags=cv2.INTER_LINEAR | flags, borderValue=0)
-    depth = cv2.warpPerspective(frame.depth, H_view_to_frame, (width, height), flags=cv2.INTER_NEAREST | flags, borderValue=0)
+    rgb = cv2.warpPerspective(frame.rgb, H_view_to_frame, (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    depth = cv2.warpPerspective(frame.depth, H_view_to_frame, (width, height), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP)
     # A ray of the view with z_view = 1 has z_frame = s: a depth z_frame along it is z_frame / s in the view.
     u, v = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
     rays_view = np.linalg.inv(K_view) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])

@@ -131,12 +131,17 @@ def workspace_camera(spec: SceneSpec) -> tuple[float, int, int]:
     return fovy, width, height
 
 
+def _optical_centre(spec: SceneSpec, p_world_cam: np.ndarray | None) -> np.ndarray:
+    """``p_world_cam``, or the paper camera's optical centre when None (world, m)."""
+    return camera_pose(spec)[0] if p_world_cam is None else np.asarray(p_world_cam, dtype=float)
+
+
 def crop_camera_pose(spec: SceneSpec, target: np.ndarray, p_world_cam: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(p_world_cam, R_world_cam) of a crop of the paper's camera turned toward ``target``
     (world, m): ``tool_cam`` (the shunt at PSM2's start) and ``jaw_cam`` (PSM1's jaw at its
     start). A crop of the same sensor; MuJoCo cameras look along -z. ``p_world_cam``: the
     camera's optical centre (default: the paper camera's; a dVRK's calibration gives its own)."""
-    cam_pos = camera_pose(spec)[0] if p_world_cam is None else np.asarray(p_world_cam, dtype=float)
+    cam_pos = _optical_centre(spec, p_world_cam)
     back = cam_pos - np.asarray(target, dtype=float)
     back /= np.linalg.norm(back)
     x_axis = np.cross([0.0, 0.0, 1.0], back)  # horizontal, like the paper camera's x
@@ -146,8 +151,7 @@ def crop_camera_pose(spec: SceneSpec, target: np.ndarray, p_world_cam: np.ndarra
 
 def crop_camera_fovy_deg(spec: SceneSpec, target: np.ndarray, p_world_cam: np.ndarray | None = None) -> float:
     """Field of view of a crop camera: a square of ``CameraSpec.roi_size`` at ``target``'s distance."""
-    cam_pos = camera_pose(spec)[0] if p_world_cam is None else np.asarray(p_world_cam, dtype=float)
-    distance = np.linalg.norm(cam_pos - np.asarray(target, dtype=float))
+    distance = np.linalg.norm(_optical_centre(spec, p_world_cam) - np.asarray(target, dtype=float))
     return math.degrees(2.0 * math.atan(0.5 * spec.camera.roi_size / distance))
 
 
