@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from avsi_gym.cli import non_negative_int
+from avsi_gym.dvrk.ros import add_ros_arguments
 from policies.scripted import EXPERIMENTS, experiment_config
 from policies.shipped import DVRK_MODELS, SHIPPED_MODELS
 
@@ -65,13 +66,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--perception", choices=("unet", "unet-gray"), default="unet", help="segmentation weights (default: the envs')")
     parser.add_argument("--rim-thickness-mm", type=float, default=None, help="rim bead thickness (default: the simulator's painted rim)")
     parser.add_argument("--seed", type=non_negative_int, default=0, help="seed of the RANSAC circle fit")
+    add_ros_arguments(parser, default_version=None)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 
-    from avsi_gym.dvrk.config import ConfigError, load_config
+    from avsi_gym.dvrk.config import ConfigError, load_config, with_ros_arguments
 
     try:
-        config = load_config(args.config)
+        config = with_ros_arguments(load_config(args.config), args)
     except ConfigError as exc:
         print(f"avsi-dvrk run: {exc}", file=sys.stderr)
         return 2
@@ -110,20 +112,20 @@ def _load_policy(args, context):
 def _run(args, config, context, policy) -> int:
     from avsi_gym.dvrk.arm import ArmError
     from avsi_gym.dvrk.camera import CameraError, open_camera
-    from avsi_gym.dvrk.check import connect_arms, connect_clock
+    from avsi_gym.dvrk.check import connect, connect_arms
     from avsi_gym.dvrk.runner import RunLog, Runner
     from avsi_gym.dvrk.sim_bench import open_bench, verdict_line
 
     try:
-        clock = connect_clock(config)
-        arms = connect_arms(config, clock)
+        bus, clock = connect(config)
+        arms = connect_arms(config, bus, clock)
     except ArmError as exc:
         print(f"avsi-dvrk run: {exc}", file=sys.stderr)
         return 1
     camera = bench = None
     try:
-        bench = open_bench(config.sim_namespace, config.connect_timeout_s)  # None on a robot
-        camera = open_camera(config.camera.backend, config.camera.options)
+        bench = open_bench(bus, config.sim_namespace, config.connect_timeout_s)  # None on a robot
+        camera = open_camera(config.camera.backend, config.camera.options, bus)
         log = RunLog(args.run_dir or RunLog.new_dir(), config.path)
         runner = Runner(
             config,

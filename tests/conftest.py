@@ -42,7 +42,8 @@ def ros(tmp_path_factory):
         import rospy  # noqa: F401
     except ImportError as exc:
         pytest.fail(f"ROS 1 cannot be imported ({exc}); 'bash scripts/install_ros.sh' installs it", pytrace=False)
-    from avsi_gym.dvrk.crtk_ros1 import init_node, wait_for_master
+    from avsi_gym.dvrk.ros import open_bus
+    from avsi_gym.dvrk.ros1 import wait_for_master
 
     port = free_port()
     uri = f"http://{HOST}:{port}"
@@ -59,8 +60,7 @@ def ros(tmp_path_factory):
     try:
         wait_for_master(uri, 20.0)
         os.environ.update(ROS_IP=HOST, ROS_HOME=env["ROS_HOME"], ROS_LOG_DIR=env["ROS_LOG_DIR"])
-        init_node("avsi_test_client", master_uri=uri, timeout_s=5.0)
-        ros = Ros(uri, env)
+        ros = Ros(uri, env, open_bus(1, master_uri=uri, timeout_s=5.0, node_name="avsi_test_client"))
         yield ros
         ros.kill_all()
     finally:
@@ -70,6 +70,25 @@ def ros(tmp_path_factory):
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+@pytest.fixture(scope="session")
+def ros2(tmp_path_factory):
+    """A DDS domain of this session's own, discovery and traffic on 127.0.0.1 only, and this
+    process's ROS 2 participant in it; subprocesses join it through their environment
+    (``ROS_DOMAIN_ID``, ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``)."""
+    try:
+        import cyclonedds  # noqa: F401
+    except ImportError as exc:
+        pytest.fail(f"Cyclone DDS cannot be imported ({exc}); pip install -c constraints.txt -e '.[ros2]' installs it", pytrace=False)
+    from avsi_gym.dvrk.ros import open_bus
+
+    domain_id = 100 + os.getpid() % 100  # not ROS 2's default 0, and not another session's on this machine
+    home = tmp_path_factory.mktemp("ros2_home")
+    env = dict(ros_env(None, home), ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    ros = Ros(f"dds://domain/{domain_id}", env, open_bus(2, domain_id=domain_id, localhost_only=True, node_name="avsi_test_client"), version=2)
+    yield ros
+    ros.kill_all()
 
 
 @pytest.fixture

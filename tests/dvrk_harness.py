@@ -1,9 +1,10 @@
-"""What the dVRK tests share: a real rosmaster on 127.0.0.1 and the processes a test starts.
+"""What the dVRK tests share: a real rosmaster on 127.0.0.1, a DDS domain of their own on
+127.0.0.1, and the processes a test starts.
 
 A process's rospy node can talk to one master for its whole life, so pytest's
 process has one master for the session (``tests/conftest.py``'s ``ros``
-fixture) and every other node (fake PSMs, the simulator-backed dVRK, image
-publishers, ``avsi-dvrk run``) is a subprocess, killed at teardown.
+fixture), and one ROS 2 domain (``ros2``), and every other node (fake PSMs, the
+simulator-backed dVRK, image publishers, ``avsi-dvrk run``) is a subprocess, killed at teardown.
 """
 
 from __future__ import annotations
@@ -54,10 +55,11 @@ def wait_for(predicate, timeout_s: float, what: str):
 
 
 class Ros:
-    """The session's master, its environment, and the processes a test started."""
+    """The session's ROS 1 master or ROS 2 domain, its environment, this process's node on it
+    (``bus``), and the processes a test started."""
 
-    def __init__(self, uri: str, env: dict[str, str]) -> None:
-        self.uri, self.env = uri, env
+    def __init__(self, uri: str, env: dict[str, str], bus, version: int = 1) -> None:
+        self.uri, self.env, self.bus, self.version = uri, env, bus, version
         self.procs: list[subprocess.Popen] = []
         self._n = 0
 
@@ -87,7 +89,7 @@ class Ros:
 
     def fake_psm(self, namespace: str, *args: str) -> subprocess.Popen:
         """Start a fake PSM and return once it serves its topics."""
-        argv = [sys.executable, "-m", "avsi_gym.dvrk.fake_psm", "--ns", namespace, *args]
+        argv = [sys.executable, "-m", "avsi_gym.dvrk.fake_psm", "--ns", namespace, "--ros", str(self.version), *args]
         return self.start(f"fake{namespace.replace('/', '_')}", argv, "serving")
 
     def kill_all(self) -> None:
@@ -96,8 +98,11 @@ class Ros:
         self.procs.clear()
 
 
-def ros_env(uri: str, home: Path) -> dict[str, str]:
-    env = dict(os.environ, ROS_MASTER_URI=uri, ROS_IP=HOST, ROS_HOME=str(home), ROS_LOG_DIR=str(home / "log"))
+def ros_env(uri: str | None, home: Path) -> dict[str, str]:
+    """The environment of a test's subprocesses: on the session's ROS 1 master (``uri``; None: none)."""
+    env = dict(os.environ, ROS_IP=HOST, ROS_HOME=str(home), ROS_LOG_DIR=str(home / "log"))
+    if uri is not None:
+        env["ROS_MASTER_URI"] = uri
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p)
     return env
 

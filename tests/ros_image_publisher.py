@@ -1,6 +1,6 @@
-"""A camera node for tests: publishes a known RGBD frame on three topics at 10 Hz.
+"""A camera node for tests: publishes a known RGBD frame on three topics at 10 Hz, on ROS 1 or 2.
 
-    python tests/ros_image_publisher.py NAMESPACE {bgr8-16UC1|rgb8-32FC1}
+    python tests/ros_image_publisher.py NAMESPACE {bgr8-16UC1|rgb8-32FC1} [1|2]
 
 The frame is :func:`synthetic` (shared with the test). Messages are packed here
 by hand, with padded rows (``step`` > width * pixel size), independently of
@@ -35,14 +35,15 @@ def _packed(rows: np.ndarray) -> tuple[bytes, int]:
 
 
 def main() -> None:
-    import rospy
-    import sensor_msgs.msg
+    from avsi_gym.dvrk.ros import open_bus
 
     ns, variant = sys.argv[1], sys.argv[2]
-    rospy.init_node("image_publisher", anonymous=True, disable_signals=True)
+    version = int(sys.argv[3]) if len(sys.argv) > 3 else 1
+    bus = open_bus(version, node_name="image_publisher")  # ROS 2: the domain of $ROS_DOMAIN_ID, loopback per the environment
+    Image, Info = bus.message("sensor_msgs/Image"), bus.message("sensor_msgs/CameraInfo")
     rgb, depth = synthetic()
-    colour = sensor_msgs.msg.Image(height=H, width=W, is_bigendian=0)
-    depth_msg = sensor_msgs.msg.Image(height=H, width=W)
+    colour = Image(height=H, width=W, is_bigendian=0)
+    depth_msg = Image(height=H, width=W)
     if variant == "bgr8-16UC1":
         colour.encoding = "bgr8"
         colour.data, colour.step = _packed(np.ascontiguousarray(rgb[..., ::-1]))
@@ -55,11 +56,15 @@ def main() -> None:
         d[d == 0] = np.nan
         depth_msg.encoding, depth_msg.is_bigendian = "32FC1", 0
         depth_msg.data, depth_msg.step = _packed(d.astype("<f4"))
-    info = sensor_msgs.msg.CameraInfo(height=H, width=W, K=K.ravel().tolist())
-    pubs = [rospy.Publisher(f"{ns}/{t}", c, queue_size=1) for t, c in (("rgb", sensor_msgs.msg.Image), ("depth", sensor_msgs.msg.Image), ("info", sensor_msgs.msg.CameraInfo))]
+    info = Info(height=H, width=W)
+    if version == 1:
+        info.K = K.ravel().tolist()
+    else:
+        info.k = K.ravel().tolist()
+    pubs = [bus.publisher(f"{ns}/{t}", c) for t, c in (("rgb", "sensor_msgs/Image"), ("depth", "sensor_msgs/Image"), ("info", "sensor_msgs/CameraInfo"))]
     print("publishing", flush=True)
-    while not rospy.is_shutdown():
-        stamp = rospy.Time.now()
+    while not bus.is_shutdown():
+        stamp = bus.stamp()
         for pub, msg in zip(pubs, (colour, depth_msg, info), strict=True):
             msg.header.stamp = stamp
             pub.publish(msg)

@@ -145,11 +145,19 @@ def test_zivid_conversion_refuses_what_is_not_a_pinhole_cloud():
 # ---- ROS image topics -------------------------------------------------------------
 
 
+@pytest.fixture(params=[1, 2], ids=["ros1", "ros2"])
+def node(request):
+    harness = request.getfixturevalue("ros" if request.param == 1 else "ros2")
+    yield harness
+    harness.kill_all()
+
+
 @pytest.mark.parametrize("variant", ["bgr8-16UC1", "rgb8-32FC1"])
-def test_ros_image_topics_round_trip(procs, variant):
-    ns = procs.namespace("camera")
-    procs.start(f"images{ns.replace('/', '_')}", [sys.executable, "tests/ros_image_publisher.py", ns, variant], "publishing")
-    camera = RosCamera(f"{ns}/rgb", f"{ns}/depth", f"{ns}/info", depth_scale_m=0.001, timeout_s=10.0)
+def test_ros_image_topics_round_trip(node, variant):
+    ns = node.namespace("camera")
+    argv = [sys.executable, "tests/ros_image_publisher.py", ns, variant, str(node.version)]
+    node.start(f"images{ns.replace('/', '_')}", argv, "publishing")
+    camera = RosCamera(node.bus, f"{ns}/rgb", f"{ns}/depth", f"{ns}/info", depth_scale_m=0.001, timeout_s=10.0)
     try:
         frame = camera.capture()
     finally:
@@ -162,8 +170,8 @@ def test_ros_image_topics_round_trip(procs, variant):
     assert frame.to_rgbd(np.eye(4)).shape == depth.shape
 
 
-def test_ros_camera_names_the_silent_topic(ros):
-    camera = RosCamera("/nobody/rgb", "/nobody/depth", "/nobody/info", timeout_s=0.3)
+def test_ros_camera_names_the_silent_topic(node):
+    camera = RosCamera(node.bus, "/nobody/rgb", "/nobody/depth", "/nobody/info", timeout_s=0.3)
     try:
         with pytest.raises(CameraError, match=r"nothing new on /nobody/rgb, /nobody/depth, /nobody/info within 0.3 s"):
             camera.capture()

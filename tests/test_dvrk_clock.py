@@ -1,5 +1,5 @@
 """The run's clock (``avsi_gym.dvrk.clock``): a trial against the sim-server ticks on the
-simulator's published time, over a real rosmaster, and a stopped simulator is an error."""
+simulator's published time, over a real rosmaster and over ROS 2, and a stopped simulator is an error."""
 
 from __future__ import annotations
 
@@ -17,11 +17,9 @@ from avsi_gym.dvrk.safety import ArmLimits, SafetyLayer, SafetyViolation
 class ClockPublisher:
     """Publishes ``rosgraph_msgs/Clock`` from this process: ``rate`` simulated seconds per wall second."""
 
-    def __init__(self, topic: str, rate: float, period_s: float = 0.01) -> None:
-        import rosgraph_msgs.msg
-        import rospy
-
-        self.pub = rospy.Publisher(topic, rosgraph_msgs.msg.Clock, queue_size=10)
+    def __init__(self, bus, topic: str, rate: float, period_s: float = 0.01) -> None:
+        self.bus, self.Clock = bus, bus.message("rosgraph_msgs/Clock")
+        self.pub = bus.publisher(topic, "rosgraph_msgs/Clock", depth=10)
         self.rate, self.period_s, self.sim_time = rate, period_s, 1.0
         self.running = threading.Event()
         self.running.set()
@@ -30,30 +28,30 @@ class ClockPublisher:
         self.thread.start()
 
     def _loop(self) -> None:
-        import rosgraph_msgs.msg
-        import rospy
-
         while not self.done.is_set():
             if self.running.is_set():
                 self.sim_time += self.rate * self.period_s
-                self.pub.publish(rosgraph_msgs.msg.Clock(clock=rospy.Time.from_sec(self.sim_time)))
+                self.pub.publish(self.Clock(clock=self.bus.stamp(self.sim_time)))
             time.sleep(self.period_s)
 
     def close(self) -> None:
         self.done.set()
         self.thread.join()
-        self.pub.unregister()
+        self.pub.close()
 
 
-@pytest.fixture
-def clock_topic(ros, request):
-    return f"{ros.namespace('clock')}/{request.node.name.replace('[', '_').replace(']', '')}"
+@pytest.fixture(params=[1, 2], ids=["ros1", "ros2"])
+def on(request):
+    """(the session's ROS 1 or ROS 2 node, a clock topic of the test's own)."""
+    harness = request.getfixturevalue("ros" if request.param == 1 else "ros2")
+    return harness.bus, f"{harness.namespace('clock')}/{request.node.name.replace('[', '_').replace(']', '')}"
 
 
-def test_sleep_follows_the_published_time_not_the_wall(clock_topic):
-    publisher = ClockPublisher(clock_topic, rate=0.25)  # a simulator at a quarter of real time
+def test_sleep_follows_the_published_time_not_the_wall(on):
+    bus, clock_topic = on
+    publisher = ClockPublisher(bus, clock_topic, rate=0.25)  # a simulator at a quarter of real time
     try:
-        clock = RosTopicClock(clock_topic, timeout_s=5.0)
+        clock = RosTopicClock(bus, clock_topic, timeout_s=5.0)
         start, wall = clock.now(), time.monotonic()
         clock.sleep(0.1)
         assert clock.now() - start >= 0.1
@@ -63,10 +61,11 @@ def test_sleep_follows_the_published_time_not_the_wall(clock_topic):
         publisher.close()
 
 
-def test_a_stopped_clock_is_an_error_naming_the_topic(clock_topic):
-    publisher = ClockPublisher(clock_topic, rate=1.0)
+def test_a_stopped_clock_is_an_error_naming_the_topic(on):
+    bus, clock_topic = on
+    publisher = ClockPublisher(bus, clock_topic, rate=1.0)
     try:
-        clock = RosTopicClock(clock_topic, timeout_s=5.0, stall_timeout_s=0.3)
+        clock = RosTopicClock(bus, clock_topic, timeout_s=5.0, stall_timeout_s=0.3)
         publisher.running.clear()  # the simulator died
         t0 = time.monotonic()
         with pytest.raises(ClockStopped, match=rf"the clock on {clock_topic} stopped at .* for 0.3 s"):
@@ -77,25 +76,27 @@ def test_a_stopped_clock_is_an_error_naming_the_topic(clock_topic):
         publisher.close()
 
 
-def test_a_silent_clock_topic_fails_fast(clock_topic):
+def test_a_silent_clock_topic_fails_fast(on):
+    bus, clock_topic = on
     with pytest.raises(ClockStopped, match=rf"nothing received on the clock topic {clock_topic} within 0.3 s"):
-        RosTopicClock(clock_topic, timeout_s=0.3)
+        RosTopicClock(bus, clock_topic, timeout_s=0.3)
 
 
 def test_no_clock_topic_is_the_wall_clock():
-    clock = open_clock(None, timeout_s=1.0)
+    clock = open_clock(None, None, timeout_s=1.0)
     assert isinstance(clock, WallClock)
     t0 = clock.now()
     clock.sleep(0.02)
     assert clock.now() - t0 >= 0.02
 
 
-def test_a_clock_that_goes_back_stops_for_good_and_the_layer_refuses(clock_topic):
+def test_a_clock_that_goes_back_stops_for_good_and_the_layer_refuses(on):
     """A restarted sim-server publishes its time from 0 again: the old measured state must not
     become fresh, so the clock latches the fault and the safety layer refuses by rule ``clock``."""
-    publisher = ClockPublisher(clock_topic, rate=1.0)
+    bus, clock_topic = on
+    publisher = ClockPublisher(bus, clock_topic, rate=1.0)
     try:
-        clock = RosTopicClock(clock_topic, timeout_s=5.0)
+        clock = RosTopicClock(bus, clock_topic, timeout_s=5.0)
         arms = {"psm1": ModelArm("psm1", clock=clock.now)}
         arms["psm1"].home()
         limits = ArmLimits(workspace_min=np.array([-1.0, -1.0, -1.0]), workspace_max=np.array([1.0, 1.0, 1.0]))

@@ -1,6 +1,7 @@
 """End to end: ``avsi-dvrk run --policy scripted`` against ``avsi-dvrk sim-server``, both as
-subprocesses on a real rosmaster, the runner perceiving with the U-Net from the served
-camera images; the simulator's own verdict says whether the 8 mm trial succeeded.
+subprocesses on a real rosmaster (ROS 1) or in a DDS domain of the session's own on loopback
+(ROS 2, ``--ros 2``), the runner perceiving with the U-Net from the served camera images; the
+simulator's own verdict says whether the 8 mm trial succeeded. Every test runs on both versions.
 
 Also through the same server: ``check`` reports without moving anything and names an
 unreachable master or a missing arm; a dry run with ``--home`` on arms nobody homed publishes
@@ -28,12 +29,13 @@ RUN_TIMEOUT_S = 600.0
 slow machine makes the 30 s trial take longer instead of changing it; this only catches a hang."""
 
 
-@pytest.fixture(scope="module")
-def sim(ros, tmp_path_factory):
+@pytest.fixture(scope="module", params=[1, 2], ids=["ros1", "ros2"])
+def sim(request, tmp_path_factory):
+    ros = request.getfixturevalue("ros" if request.param == 1 else "ros2")
     tmp = tmp_path_factory.mktemp("sim")
     prefix = ros.namespace("sim").rsplit("/", 1)[0]
     config = tmp / "sim.yaml"
-    argv = [sys.executable, "-m", "deploy.cli", "sim-server", "--shunt-od-mm", "8", "--vessel-angle-deg", "0",
+    argv = [sys.executable, "-m", "deploy.cli", "sim-server", "--ros", str(ros.version), "--shunt-od-mm", "8", "--vessel-angle-deg", "0",
             "--seed", str(SEED), "--prefix", prefix, "--write-config", str(config), "--camera-period", "1.0"]  # fmt: skip
     proc = ros.start(f"sim_server{prefix.replace('/', '_')}", argv, "serving", timeout_s=120)
     yield ros, prefix, config, tmp
@@ -59,18 +61,12 @@ def _variant(config, tmp, name: str, edit) -> str:
 class CommandRecorder:
     """Every message on both arms' command topics (as the robot would receive them)."""
 
-    def __init__(self, prefix: str) -> None:
-        import geometry_msgs.msg
-        import rospy
-        import sensor_msgs.msg
-        import std_msgs.msg
-
-        from avsi_gym.dvrk.crtk_ros1 import string_stamped_class
-
+    def __init__(self, bus, prefix: str) -> None:
         self.lock, self.seen = threading.Lock(), []
-        topics = {"servo_cp": geometry_msgs.msg.PoseStamped, "move_cp": geometry_msgs.msg.PoseStamped, "jaw/move_jp": sensor_msgs.msg.JointState,
-                  "jaw/servo_jp": sensor_msgs.msg.JointState, "hold": std_msgs.msg.Empty, "state_command": string_stamped_class()}  # fmt: skip
-        self.subs = [rospy.Subscriber(f"{prefix}/{arm}/{t}", cls, self._on(f"{arm}/{t}")) for arm in ("PSM1", "PSM2") for t, cls in topics.items()]
+        topics = {"servo_cp": "geometry_msgs/PoseStamped", "move_cp": "geometry_msgs/PoseStamped", "jaw/move_jp": "sensor_msgs/JointState",
+                  "jaw/servo_jp": "sensor_msgs/JointState", "hold": "std_msgs/Empty", "state_command": "crtk_msgs/StringStamped"}  # fmt: skip
+        self.subs = [bus.subscribe(f"{prefix}/{arm}/{t}", ros_type, self._on(f"{arm}/{t}"), qos="events", depth=100)
+                     for arm in ("PSM1", "PSM2") for t, ros_type in topics.items()]  # fmt: skip
 
     def _on(self, name: str):
         def callback(msg) -> None:
@@ -81,34 +77,40 @@ class CommandRecorder:
 
     def close(self) -> None:
         for s in self.subs:
-            s.unregister()
+            s.close()
 
 
 def test_check_reports_and_moves_nothing_then_names_what_is_missing(sim):
     ros, prefix, config, tmp = sim
-    recorder = CommandRecorder(prefix)
+    recorder = CommandRecorder(ros.bus, prefix)
     try:
         out = avsi_dvrk(ros, "check", "--config", str(config), timeout=60)
         assert out.returncode == 0, out.stdout + out.stderr
         assert "psm1: DISABLED, homed False" in out.stdout and "psm2: DISABLED" in out.stdout
         assert "camera (ros): 870x563" in out.stdout and "check: OK (nothing was moved)" in out.stdout
+        assert ("ros: the ROS master at" if ros.version == 1 else "ros: ROS 2 (DDS domain") in out.stdout, out.stdout
         assert recorder.seen == []
     finally:
         recorder.close()
     missing = _variant(config, tmp, "missing", lambda d: d["arms"]["psm2"].update(namespace="/nobody/PSM2") or d["ros"].update(connect_timeout_s=1.0))
     out = avsi_dvrk(ros, "check", "--config", missing, "--no-camera", timeout=60)
     assert out.returncode == 1 and "FAIL psm2: psm2: nothing received yet on measured_cp" in out.stdout, out.stdout
-    closed = _variant(config, tmp, "closed", lambda d: d["ros"].update(master_uri=f"http://127.0.0.1:{free_port()}", connect_timeout_s=1.0))
-    out = avsi_dvrk(ros, "check", "--config", closed, timeout=60)
-    assert out.returncode == 1 and "FAIL ros: no ROS master answers at" in out.stdout, out.stdout
+    if ros.version == 1:
+        closed = _variant(config, tmp, "closed", lambda d: d["ros"].update(master_uri=f"http://127.0.0.1:{free_port()}", connect_timeout_s=1.0))
+        out = avsi_dvrk(ros, "check", "--config", closed, timeout=60)
+        assert out.returncode == 1 and "FAIL ros: no ROS master answers at" in out.stdout, out.stdout
+    else:  # ROS 2 has no master to miss; another domain is a world where nobody serves the arms
+        other = _variant(config, tmp, "other_domain", lambda d: d["ros"].update(domain_id=(d["ros"]["domain_id"] + 1) % 200, connect_timeout_s=1.0))
+        out = avsi_dvrk(ros, "check", "--config", other, "--no-camera", timeout=60)
+        assert out.returncode == 1 and "FAIL ros: nothing received on the clock topic" in out.stdout, out.stdout
 
 
-def _operating_states(prefix: str) -> dict[str, str]:
-    from avsi_gym.dvrk.crtk_ros1 import CrtkArm, CrtkTopics
+def _operating_states(bus, prefix: str) -> dict[str, str]:
+    from avsi_gym.dvrk.crtk import CrtkArm, CrtkTopics
 
     out = {}
     for arm in ("PSM1", "PSM2"):
-        client = CrtkArm.connect(arm.lower(), CrtkTopics(namespace=f"{prefix}/{arm}"), timeout_s=15.0)
+        client = CrtkArm.connect(arm.lower(), CrtkTopics(namespace=f"{prefix}/{arm}"), bus, timeout_s=15.0)
         try:
             s = client.state()
             out[arm] = f"{s.operating_state}, homed {s.homed}"
@@ -125,14 +127,14 @@ def test_dry_run_with_home_on_unhomed_arms_publishes_nothing(sim):
     """The recommended dry run on a fresh server: --home is recorded, not sent, and the dry run
     goes on as if the arms were homed, every command still judged by the safety layer."""
     ros, prefix, config, tmp = sim
-    assert _operating_states(prefix) == {"PSM1": "DISABLED, homed False", "PSM2": "DISABLED, homed False"}
+    assert _operating_states(ros.bus, prefix) == {"PSM1": "DISABLED, homed False", "PSM2": "DISABLED, homed False"}
     short = _variant(config, tmp, "short", lambda d: d["task"].update(time_limit_s=1.0))
-    recorder = CommandRecorder(prefix)
+    recorder = CommandRecorder(ros.bus, prefix)
     connected, done = [], threading.Event()
 
     def watch() -> None:  # the runner's publishers do reach the recorder while it runs
         while not done.is_set():
-            connected.append(sum(s.get_num_connections() for s in recorder.subs))
+            connected.append(sum(s.publisher_count() > 0 for s in recorder.subs))
             done.wait(0.05)
 
     watcher = threading.Thread(target=watch)
@@ -154,20 +156,17 @@ def test_dry_run_with_home_on_unhomed_arms_publishes_nothing(sim):
         done.set()
         watcher.join()
         recorder.close()
-    assert _operating_states(prefix) == {"PSM1": "DISABLED, homed False", "PSM2": "DISABLED, homed False"}
+    assert _operating_states(ros.bus, prefix) == {"PSM1": "DISABLED, homed False", "PSM2": "DISABLED, homed False"}
 
 
 def test_scripted_trials_in_a_row_against_the_simulator_each_get_a_fresh_episode_and_a_verdict(sim):
     """Two runs against one server, as a user repeats a trial: the first (seed 1) succeeds; the
     second gets the next episode (a new scene, the shunt back in PSM2's closed jaw) and its own
     verdict. Each run prints the verdict and where its log is."""
-    import rospy
-    import std_msgs.msg
-
     ros, prefix, config, tmp = sim
     verdicts = []
-    sub = rospy.Subscriber(f"{prefix}/avsi_sim/verdict", std_msgs.msg.String, lambda m: verdicts.append(json.loads(m.data)))
-    recorder = CommandRecorder(prefix)  # the positive control of the dry run's test
+    sub = ros.bus.subscribe(f"{prefix}/avsi_sim/verdict", "std_msgs/String", lambda m: verdicts.append(json.loads(m.data)), qos="latched", depth=10)
+    recorder = CommandRecorder(ros.bus, prefix)  # the positive control of the dry run's test
     try:
         run_dir = tmp / "run"
         out = avsi_dvrk(ros, "run", "--config", str(config), "--policy", "scripted", "--home", "--run-dir", str(run_dir), timeout=RUN_TIMEOUT_S)
@@ -197,7 +196,7 @@ def test_scripted_trials_in_a_row_against_the_simulator_each_get_a_fresh_episode
         assert re.search(r"avsi-dvrk run: verdict: (SUCCESS|FAILURE [DS]:) .*episode", out2.stdout), out2.stdout
         wait_for(lambda: [v for v in verdicts if v["episode"] == second["episode"]["episode"]], 30.0, "the second episode's verdict")
     finally:
-        sub.unregister()
+        sub.close()
         recorder.close()
     replay = avsi_dvrk(ros, "replay", str(run_dir), timeout=60)
     assert replay.returncode == 0 and "status: completed" in replay.stdout and (run_dir / "overview.png").is_file()

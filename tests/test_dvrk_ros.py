@@ -1,14 +1,16 @@
-"""The CRTK client against real ROS 1: a real rosmaster, fake PSM nodes in their own processes.
+"""The CRTK client against real ROS 1 and real ROS 2: fake PSM nodes in their own processes.
 
-The session's ``rosmaster --core`` on 127.0.0.1 on a free port (``tests/conftest.py``);
-fake PSMs are ``python -m avsi_gym.dvrk.fake_psm`` subprocesses, each under its
-own namespace so that one test's node never talks to another's client; every
-process is killed at teardown. This process's own ROS node (the client) can
-talk to one master only, for its whole life (rospy's rule), hence one master
-per pytest process.
+ROS 1: the session's ``rosmaster --core`` on 127.0.0.1 on a free port (``tests/conftest.py``);
+ROS 2: the session's own DDS domain, discovery on 127.0.0.1 only. Fake PSMs are
+``python -m avsi_gym.dvrk.fake_psm [--ros 2]`` subprocesses, each under its own namespace so
+that one test's node never talks to another's client; every process is killed at teardown.
+This process's own ROS 1 node (the client) can talk to one master only, for its whole life
+(rospy's rule), hence one master per pytest process. The tests of the protocol (handshake,
+motion, jaw, staleness, the safety layer on the wire) run on both versions (the ``node``
+fixture); those of the master and of where rospy listens on ROS 1 alone.
 
-Needs ROS 1 (``scripts/setup.sh`` installs it through ``scripts/install_ros.sh``); without it the
-``ros`` fixture fails and says so.
+Needs ROS 1 (``scripts/setup.sh`` installs it through ``scripts/install_ros.sh``) and Cyclone
+DDS (the ``ros2`` extra); without them the fixtures fail and say so.
 """
 
 from __future__ import annotations
@@ -29,26 +31,27 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from avsi_gym.dvrk.arm import ArmTimeout, rotation_exp
-from avsi_gym.dvrk.crtk_ros1 import (
-    CrtkArm,
-    CrtkTopics,
-    MasterUnreachable,
-    bind_to_master_interface,
-    interface_towards,
-    msg_to_pose,
-    wait_for_master,
-)
+from avsi_gym.dvrk.crtk import CrtkArm, CrtkTopics, msg_to_pose
+from avsi_gym.dvrk.ros1 import MasterUnreachable, bind_to_master_interface, interface_towards, wait_for_master
 from avsi_gym.dvrk.safety import ArmLimits, SafetyLayer, SafetyViolation
 
 
-def connect(ns: str, **topics) -> CrtkArm:
-    return CrtkArm.connect(ns.strip("/").lower(), CrtkTopics(namespace=ns, **topics), timeout_s=15.0)
+@pytest.fixture(params=[1, 2], ids=["ros1", "ros2"])
+def node(request):
+    """The session's ROS 1 or ROS 2 harness (``dvrk_harness.Ros``), killing what the test started."""
+    harness = request.getfixturevalue("ros" if request.param == 1 else "ros2")
+    yield harness
+    harness.kill_all()
 
 
-def test_enable_home_handshake(procs):
-    ns = procs.namespace()
-    procs.fake_psm(ns, "--home-time", "0.3")
-    arm = connect(ns)
+def connect(harness, ns: str, **topics) -> CrtkArm:
+    return CrtkArm.connect(ns.strip("/").lower(), CrtkTopics(namespace=ns, **topics), harness.bus, timeout_s=15.0)
+
+
+def test_enable_home_handshake(node):
+    ns = node.namespace()
+    node.fake_psm(ns, "--home-time", "0.3")
+    arm = connect(node, ns)
     try:
         s = arm.state()
         assert (s.operating_state, s.enabled, s.homed) == ("DISABLED", False, False)
@@ -64,10 +67,10 @@ def test_enable_home_handshake(procs):
         arm.close()
 
 
-def test_home_times_out_with_the_state_it_saw(procs):
-    ns = procs.namespace()
-    procs.fake_psm(ns, "--home-time", "30")
-    arm = connect(ns)
+def test_home_times_out_with_the_state_it_saw(node):
+    ns = node.namespace()
+    node.fake_psm(ns, "--home-time", "30")
+    arm = connect(node, ns)
     try:
         with pytest.raises(ArmTimeout, match=r"did not home within 0.5 s .*state ENABLED, homed False, busy True"):
             arm.home(timeout_s=0.5)
@@ -75,10 +78,10 @@ def test_home_times_out_with_the_state_it_saw(procs):
         arm.close()
 
 
-def test_move_cp_converges_at_bounded_speed(procs):
-    ns = procs.namespace()
-    procs.fake_psm(ns, "--speed", "0.02", "--home-time", "0.05")
-    arm = connect(ns)
+def test_move_cp_converges_at_bounded_speed(node):
+    ns = node.namespace()
+    node.fake_psm(ns, "--speed", "0.02", "--home-time", "0.05")
+    arm = connect(node, ns)
     try:
         arm.home(timeout_s=5.0)
         start = arm.state().T_base_tip
@@ -100,10 +103,10 @@ def test_move_cp_converges_at_bounded_speed(procs):
         arm.close()
 
 
-def test_servo_cp_and_jaw(procs):
-    ns = procs.namespace()
-    procs.fake_psm(ns, "--home-time", "0.05", "--jaw-speed", "2.0")
-    arm = connect(ns)
+def test_servo_cp_and_jaw(node):
+    ns = node.namespace()
+    node.fake_psm(ns, "--home-time", "0.05", "--jaw-speed", "2.0")
+    arm = connect(node, ns)
     try:
         arm.home(timeout_s=5.0)
         target = arm.state().T_base_tip.copy()
@@ -119,10 +122,10 @@ def test_servo_cp_and_jaw(procs):
         arm.close()
 
 
-def test_motion_is_ignored_until_homed(procs):
-    ns = procs.namespace()
-    procs.fake_psm(ns)
-    arm = connect(ns)
+def test_motion_is_ignored_until_homed(node):
+    ns = node.namespace()
+    node.fake_psm(ns)
+    arm = connect(node, ns)
     try:
         before = arm.state().T_base_tip
         moved = before.copy()
@@ -147,7 +150,7 @@ def _topic_types(ros) -> tuple[dict[str, str], dict[str, list[str]], dict[str, l
 def test_exact_topic_names_and_types(procs, cp_type):
     ns = procs.namespace()
     procs.fake_psm(ns, "--cp-type", cp_type)
-    arm = connect(ns, cp_type=cp_type)
+    arm = connect(procs, ns, cp_type=cp_type)
     try:
         types, pubs, subs = _topic_types(procs)
         cp = f"geometry_msgs/{cp_type}"
@@ -177,17 +180,17 @@ def test_exact_topic_names_and_types(procs, cp_type):
         arm.close()
 
 
-def test_state_goes_stale_when_the_node_dies(procs):
-    ns = procs.namespace()
-    node = procs.fake_psm(ns, "--home-time", "0.05")
-    arm = connect(ns)
+def test_state_goes_stale_when_the_node_dies(node):
+    ns = node.namespace()
+    fake = node.fake_psm(ns, "--home-time", "0.05")
+    arm = connect(node, ns)
     try:
         arm.home(timeout_s=5.0)
         layer = SafetyLayer({"psm1": arm}, {"psm1": _LIMITS_AROUND(arm)}, stale_after_s=0.2)
         safe = layer.arm("psm1")
         safe.servo_cp(arm.state().T_base_tip)  # fresh: accepted
         assert arm.state().age() < 0.2
-        kill(node)
+        kill(fake)
         time.sleep(0.4)
         assert arm.state().age() > 0.35
         with pytest.raises(SafetyViolation) as info:
@@ -197,9 +200,9 @@ def test_state_goes_stale_when_the_node_dies(procs):
         arm.close()
 
 
-def test_connect_names_a_missing_arm(procs):
+def test_connect_names_a_missing_arm(node):
     with pytest.raises(ArmTimeout, match=r"nothing received yet on measured_cp, operating_state, jaw/measured_js under /nobody"):
-        CrtkArm.connect("psm1", CrtkTopics(namespace="/nobody"), timeout_s=0.5)
+        CrtkArm.connect("psm1", CrtkTopics(namespace="/nobody"), node.bus, timeout_s=0.5)
 
 
 def test_unreachable_master_is_a_clear_error_within_the_timeout(ros):
@@ -224,9 +227,10 @@ def test_unreachable_master_from_a_fresh_process(ros):
     closed = f"http://{HOST}:{free_port()}"
     code = (
         "import time; t = time.monotonic()\n"
-        "from avsi_gym.dvrk.crtk_ros1 import CrtkArm, CrtkTopics, MasterUnreachable\n"
+        "from avsi_gym.dvrk.ros import open_bus\n"
+        "from avsi_gym.dvrk.ros1 import MasterUnreachable\n"
         "try:\n"
-        f"    CrtkArm.connect('psm1', CrtkTopics(), master_uri={closed!r}, timeout_s=1.0)\n"
+        f"    open_bus(1, master_uri={closed!r}, timeout_s=1.0)\n"
         "except MasterUnreachable as exc:\n"
         "    print('ERR', exc); print('ELAPSED', time.monotonic() - t)\n"
     )
@@ -265,18 +269,14 @@ def _LIMITS_AROUND(arm: CrtkArm, half_box: float = 0.01) -> ArmLimits:
 class _Recorder:
     """Every command message that crosses the wire on an arm's command topics."""
 
-    def __init__(self, topics: CrtkTopics) -> None:
-        import geometry_msgs.msg
-        import rospy
-        import sensor_msgs.msg
-
+    def __init__(self, bus, topics: CrtkTopics) -> None:
         self.lock = threading.Lock()
         self.poses: list[np.ndarray] = []
         self.jaws: list[float] = []
-        cp = getattr(geometry_msgs.msg, topics.cp_type)
+        cp = f"geometry_msgs/{topics.cp_type}"
         self.subs = [
-            rospy.Subscriber(topics.topic(k), cp, self._pose, queue_size=1000) for k in ("move_cp", "servo_cp")
-        ] + [rospy.Subscriber(topics.topic(k), sensor_msgs.msg.JointState, self._jaw, queue_size=1000) for k in ("jaw_move_jp", "jaw_servo_jp")]
+            bus.subscribe(topics.topic(k), cp, self._pose, qos="events", depth=1000) for k in ("move_cp", "servo_cp")
+        ] + [bus.subscribe(topics.topic(k), "sensor_msgs/JointState", self._jaw, qos="events", depth=1000) for k in ("jaw_move_jp", "jaw_servo_jp")]
 
     def _pose(self, msg) -> None:
         with self.lock:
@@ -288,7 +288,7 @@ class _Recorder:
 
     def close(self) -> None:
         for s in self.subs:
-            s.unregister()
+            s.close()
 
 
 _wire_command = st.one_of(
@@ -298,15 +298,16 @@ _wire_command = st.one_of(
 )
 
 
-@pytest.fixture(scope="module")
-def wire(ros):
+@pytest.fixture(scope="module", params=[1, 2], ids=["ros1", "ros2"])
+def wire(request):
     """One fake PSM, a client arm and a recorder shared by the examples of the property test."""
-    ns = ros.namespace()
-    proc = ros.fake_psm(ns, "--home-time", "0.05", "--speed", "0.05")
-    arm = connect(ns)
+    harness = request.getfixturevalue("ros" if request.param == 1 else "ros2")
+    ns = harness.namespace()
+    proc = harness.fake_psm(ns, "--home-time", "0.05", "--speed", "0.05")
+    arm = connect(harness, ns)
     arm.home(timeout_s=5.0)
-    recorder = _Recorder(arm.topics)
-    wait_for(lambda: all(s.get_num_connections() > 0 for s in recorder.subs), 10.0, "the recorder's connections")
+    recorder = _Recorder(harness.bus, arm.topics)
+    wait_for(lambda: all(s.publisher_count() > 0 for s in recorder.subs), 10.0, "the recorder's connections")
     limits = _LIMITS_AROUND(arm)
     yield arm, recorder, limits
     recorder.close()

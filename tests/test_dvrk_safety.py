@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 
 from avsi_gym.dvrk.arm import DISABLED, ArmStateUnavailable, pose, rotation_angle, rotation_exp
 from avsi_gym.dvrk.clock import ClockJumped
-from avsi_gym.dvrk.crtk_ros1 import msg_to_pose
+from avsi_gym.dvrk.crtk import msg_to_pose
 from avsi_gym.dvrk.fake_psm import DEFAULT_START, ModelArm, PsmModel
 from avsi_gym.dvrk.safety import RULES, ArmLimits, SafetyLayer, SafetyViolation, state_problem
 

@@ -15,7 +15,7 @@ import pytest
 import yaml
 from dvrk_harness import HOST, REPO, free_port, kill, restore_sigint, wait_for
 
-from avsi_gym.dvrk.crtk_ros1 import MasterUnreachable, wait_for_master
+from avsi_gym.dvrk.ros1 import MasterUnreachable, wait_for_master
 from avsi_gym.dvrk.ros_master import MasterStartFailed, start_master
 
 
@@ -79,7 +79,7 @@ def test_start_master_serves_through_its_own_master_on_loopback_and_takes_it_dow
         assert yaml.safe_load(config.read_text())["ros"]["master_uri"] == uri
         # a client with no ROS_MASTER_URI at all finds the master through the written config
         out = _run([sys.executable, "-m", "deploy.cli", "check", "--config", str(config), "--no-camera"], _env(ros, None), timeout=60)
-        assert out.returncode == 0 and "psm1: DISABLED, homed False" in out.stdout and f"ros master: {uri}" in out.stdout, out.stdout + out.stderr
+        assert out.returncode == 0 and "psm1: DISABLED, homed False" in out.stdout and f"ros: the ROS master at {uri}" in out.stdout, out.stdout + out.stderr
         server.send_signal(signal.SIGTERM)
         server.wait(timeout=30)
         wait_for(lambda: not _answers(uri), 10.0, "the server's master to stop with it")

@@ -1,7 +1,12 @@
 """Running the AVSI policies on a da Vinci Research Kit.
 
     arm.py          the arm interface in plain numpy types (no ROS, no PyKDL)
-    crtk_ros1.py    that interface over CRTK topics through ROS 1 (rospy, imported lazily)
+    crtk.py         that interface over CRTK topics (the arm client, and the robot side the simulators serve)
+    ros.py          one publish/subscribe interface for ROS 1 and ROS 2 (a Bus), and its quality-of-service kinds
+    ros1.py         ROS 1 through rospy and its master (rospy imported lazily)
+    ros2.py         ROS 2 through Cyclone DDS, the wire protocol rclpy nodes speak (cyclonedds imported lazily)
+    ros2_msgs.py    the ROS 2 messages used here, as DDS types laid out as ROS 2's
+    ros_master.py   start and stop a ROS 1 master on loopback
     safety.py       the safety layer between a policy and the arms (pure numpy)
     config.py       dvrk.yaml: calibration, limits, topics, task; validated on load
     clock.py        the run's clock: the wall clock, or the sim-server's simulated time

@@ -10,11 +10,11 @@ Backends (``camera.backend`` in dvrk.yaml):
 
     realsense  Intel RealSense through pyrealsense2 (depth aligned to colour)
     zivid      Zivid through its SDK; point clouds in mm -> metric depth + K (:func:`zivid_xyz_to_depth`)
-    ros        sensor_msgs/Image rgb8/bgr8 + 16UC1/32FC1 depth + CameraInfo, decoded with numpy
+    ros        sensor_msgs/Image rgb8/bgr8 + 16UC1/32FC1 depth + CameraInfo (ROS 1 or 2), decoded with numpy
                (cv_bridge is not installable here, and numpy is all it takes)
     replay     the frames a run folder recorded (``frames/*.npz``)
 
-Every vendor SDK and rospy is imported only when its backend is opened, so this
+Every vendor SDK and ROS is imported only when its backend is opened, so this
 module imports on any machine.
 """
 
@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from avsi_gym.dvrk.ros import Bus
 from avsi_gym.perception.frames import RGBDFrame
 
 ZIVID_MIN_POINTS = 100
@@ -273,22 +274,21 @@ def decode_depth(msg: Any, depth_scale_m: float = 0.001) -> np.ndarray:
 
 
 def camera_info_K(msg: Any) -> np.ndarray:
-    """The 3x3 K of a ``sensor_msgs/CameraInfo`` (its ``K`` field, row-major)."""
-    K = np.asarray(msg.K, dtype=np.float64).reshape(3, 3)
+    """The 3x3 K of a ``sensor_msgs/CameraInfo`` (its ``K`` field on ROS 1, ``k`` on ROS 2; row-major)."""
+    K = np.asarray(msg.K if hasattr(msg, "K") else msg.k, dtype=np.float64).reshape(3, 3)
     if not K[0, 0] > 0:
         raise CameraError("camera_info has no intrinsics (K[0] = 0): is the camera calibrated?")
     return K
 
 
-def encode_image(array: np.ndarray, encoding: str, stamp: Any = None, frame_id: str = "camera") -> Any:
-    """A ``sensor_msgs/Image`` of an rgb8 (H, W, 3) uint8 or 32FC1 (H, W) float32 array (little-endian)."""
-    import sensor_msgs.msg
-
+def encode_image(array: np.ndarray, encoding: str, image_class: type, stamp: Any = None, frame_id: str = "camera") -> Any:
+    """A ``sensor_msgs/Image`` (of ``image_class``, the bus's) of an rgb8 (H, W, 3) uint8 or
+    32FC1 (H, W) float32 array (little-endian)."""
     array = np.ascontiguousarray(array)
     expected = {"rgb8": (np.uint8, 3), "32FC1": (np.float32, 2), "16UC1": (np.uint16, 2)}
     if encoding not in expected or array.dtype != expected[encoding][0] or array.ndim != expected[encoding][1]:
         raise ValueError(f"cannot encode a {array.dtype} array of shape {array.shape} as {encoding}")
-    msg = sensor_msgs.msg.Image(height=array.shape[0], width=array.shape[1], encoding=encoding, is_bigendian=0)
+    msg = image_class(height=array.shape[0], width=array.shape[1], encoding=encoding, is_bigendian=0)
     msg.step = array.shape[1] * array.itemsize * (array.shape[2] if array.ndim == 3 else 1)
     msg.data = array.astype(array.dtype.newbyteorder("<")).tobytes()
     msg.header.frame_id = frame_id
@@ -297,15 +297,16 @@ def encode_image(array: np.ndarray, encoding: str, stamp: Any = None, frame_id: 
     return msg
 
 
-def encode_camera_info(K: np.ndarray, width: int, height: int, stamp: Any = None, frame_id: str = "camera") -> Any:
-    """A ``sensor_msgs/CameraInfo`` of an undistorted pinhole camera."""
-    import sensor_msgs.msg
-
+def encode_camera_info(K: np.ndarray, width: int, height: int, info_class: type, stamp: Any = None, frame_id: str = "camera") -> Any:
+    """A ``sensor_msgs/CameraInfo`` (of ``info_class``, the bus's) of an undistorted pinhole camera."""
     K = np.asarray(K, dtype=np.float64)
     P = np.zeros((3, 4))
     P[:, :3] = K
-    msg = sensor_msgs.msg.CameraInfo(width=int(width), height=int(height), distortion_model="plumb_bob")
-    msg.D, msg.K, msg.R, msg.P = [0.0] * 5, K.ravel().tolist(), np.eye(3).ravel().tolist(), P.ravel().tolist()
+    msg = info_class(width=int(width), height=int(height), distortion_model="plumb_bob")
+    values = [0.0] * 5, K.ravel().tolist(), np.eye(3).ravel().tolist(), P.ravel().tolist()
+    names = ("D", "K", "R", "P") if hasattr(msg, "K") else ("d", "k", "r", "p")  # ROS 1's names, ROS 2's
+    for name, value in zip(names, values, strict=True):
+        setattr(msg, name, value)
     msg.header.frame_id = frame_id
     if stamp is not None:
         msg.header.stamp = stamp
@@ -313,31 +314,26 @@ def encode_camera_info(K: np.ndarray, width: int, height: int, stamp: Any = None
 
 
 class RosCamera(Camera):
-    """RGB, depth and camera_info topics (e.g. realsense2_camera's aligned depth).
+    """RGB, depth and camera_info topics (e.g. realsense2_camera's aligned depth), on ROS 1 or 2.
 
     ``capture`` returns the first set of the three messages that all arrived
     after it was called, so a frame is never older than the call (a stale
-    frame would show the scene before the last motion). Call
-    :func:`~avsi_gym.dvrk.crtk_ros1.init_node` first.
+    frame would show the scene before the last motion).
     """
 
     name = "ros"
 
-    def __init__(self, rgb_topic: str, depth_topic: str, camera_info_topic: str, depth_scale_m: float = 0.001, timeout_s: float = 2.0) -> None:
-        from avsi_gym.dvrk.crtk_ros1 import import_rospy
-
-        rospy = import_rospy()
-        import sensor_msgs.msg
-
+    def __init__(self, bus: Bus, rgb_topic: str, depth_topic: str, camera_info_topic: str, depth_scale_m: float = 0.001, timeout_s: float = 2.0) -> None:
         self.topics = (rgb_topic, depth_topic, camera_info_topic)
         self.depth_scale_m, self.timeout_s = float(depth_scale_m), float(timeout_s)
+        self._bus = bus
         self._cond = threading.Condition()
         self._latest: dict[str, tuple[Any, float]] = {}
-        Image, Info = sensor_msgs.msg.Image, sensor_msgs.msg.CameraInfo
         self._subs = [
-            rospy.Subscriber(topic, cls, self._on(key), queue_size=1, buff_size=2**26)
-            for key, topic, cls in (("rgb", rgb_topic, Image), ("depth", depth_topic, Image), ("info", camera_info_topic, Info))
-        ]
+            bus.subscribe(topic, ros_type, self._on(key))
+            for key, topic, ros_type in (
+                ("rgb", rgb_topic, "sensor_msgs/Image"), ("depth", depth_topic, "sensor_msgs/Image"), ("info", camera_info_topic, "sensor_msgs/CameraInfo"))
+        ]  # fmt: skip
 
     def _on(self, key: str):
         def callback(msg) -> None:
@@ -363,11 +359,11 @@ class RosCamera(Camera):
         rgb, depth = decode_rgb(fresh["rgb"]), decode_depth(fresh["depth"], self.depth_scale_m)
         if rgb.shape[:2] != depth.shape:
             raise CameraError(f"ros camera: rgb {rgb.shape[:2]} and depth {depth.shape} differ: subscribe to the depth aligned to colour")
-        return CameraFrame(rgb, depth, camera_info_K(fresh["info"]), fresh["rgb"].header.stamp.to_sec())
+        return CameraFrame(rgb, depth, camera_info_K(fresh["info"]), self._bus.seconds(fresh["rgb"].header.stamp))
 
     def close(self) -> None:
         for sub in self._subs:
-            sub.unregister()
+            sub.close()
         self._subs = []
 
 
@@ -395,14 +391,17 @@ class ReplayCamera(Camera):
         return frame
 
 
-def open_camera(backend: str, options: dict[str, Any]) -> Camera:
-    """The camera of a dvrk.yaml ``camera`` section (see :data:`avsi_gym.dvrk.config.CAMERA_BACKENDS`)."""
+def open_camera(backend: str, options: dict[str, Any], bus: Bus | None = None) -> Camera:
+    """The camera of a dvrk.yaml ``camera`` section (see :data:`avsi_gym.dvrk.config.CAMERA_BACKENDS`);
+    the ``ros`` backend subscribes on ``bus`` (the run's node)."""
     if backend == "ros":
         keys = ("rgb_topic", "depth_topic", "camera_info_topic")
         missing = [k for k in keys if k not in options]
         if missing:
             raise CameraError(f"camera backend ros needs {', '.join(missing)}")
-        return RosCamera(**options)
+        if bus is None:
+            raise CameraError("camera backend ros needs the run's ROS node (open_camera(..., bus=open_bus(...)))")
+        return RosCamera(bus, **options)
     if backend == "realsense":
         return RealSenseCamera(**options)
     if backend == "zivid":

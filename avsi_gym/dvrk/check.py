@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,17 +20,18 @@ import numpy as np
 
 from avsi_gym.dvrk.clock import Clock, open_clock
 from avsi_gym.dvrk.config import DvrkConfig
+from avsi_gym.dvrk.ros import Bus, add_ros_arguments
 
 
-def connect_arms(config: DvrkConfig, clock: Clock) -> dict:
-    """A connected :class:`~avsi_gym.dvrk.crtk_ros1.CrtkArm` per arm of the config, stamping
-    states on ``clock`` (:func:`connect_clock`); ``ArmError`` naming the first that fails."""
-    from avsi_gym.dvrk.crtk_ros1 import CrtkArm
+def connect_arms(config: DvrkConfig, bus: Bus, clock: Clock) -> dict:
+    """A connected :class:`~avsi_gym.dvrk.crtk.CrtkArm` per arm of the config on ``bus``, stamping
+    states on ``clock`` (:func:`connect`); ``ArmError`` naming the first that fails."""
+    from avsi_gym.dvrk.crtk import CrtkArm
 
     arms = {}
     try:
         for name, arm in config.arms.items():
-            arms[name] = CrtkArm.connect(name, arm.topics, config.master_uri, config.connect_timeout_s, clock=clock.now)
+            arms[name] = CrtkArm.connect(name, arm.topics, bus, config.connect_timeout_s, clock=clock.now)
     except BaseException:
         for arm in arms.values():
             arm.close()
@@ -39,12 +39,11 @@ def connect_arms(config: DvrkConfig, clock: Clock) -> dict:
     return arms
 
 
-def connect_clock(config: DvrkConfig) -> Clock:
-    """Start the ROS node and open the run's clock (:mod:`avsi_gym.dvrk.clock`); ``ArmError`` if either fails."""
-    from avsi_gym.dvrk.crtk_ros1 import init_node
-
-    init_node(master_uri=config.master_uri, timeout_s=config.connect_timeout_s)
-    return open_clock(config.clock_topic, config.connect_timeout_s)
+def connect(config: DvrkConfig) -> tuple[Bus, Clock]:
+    """Start the ROS node the config names and open the run's clock (:mod:`avsi_gym.dvrk.clock`);
+    ``ArmError`` if either fails."""
+    bus = config.open_bus()
+    return bus, open_clock(bus, config.clock_topic, config.connect_timeout_s)
 
 
 def _mm(v: np.ndarray) -> str:
@@ -78,10 +77,10 @@ def report_arm(config: DvrkConfig, name: str, arm, clock: Clock) -> tuple[bool, 
     return inside and age <= config.stale_after_s, lines
 
 
-def report_camera(config: DvrkConfig) -> list[str]:
+def report_camera(config: DvrkConfig, bus: Bus | None = None) -> list[str]:
     from avsi_gym.dvrk.camera import open_camera
 
-    camera = open_camera(config.camera.backend, config.camera.options)
+    camera = open_camera(config.camera.backend, config.camera.options, bus)
     try:
         frame = camera.capture()
     finally:
@@ -99,30 +98,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="avsi-dvrk check", description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", type=Path, required=True)
     parser.add_argument("--no-camera", action="store_true", help="skip the camera")
+    add_ros_arguments(parser, default_version=None)
     args = parser.parse_args(argv)
 
     from avsi_gym.dvrk.arm import ArmError
     from avsi_gym.dvrk.camera import CameraError
-    from avsi_gym.dvrk.config import ConfigError, load_config
-    from avsi_gym.dvrk.crtk_ros1 import CrtkArm
+    from avsi_gym.dvrk.config import ConfigError, load_config, with_ros_arguments
+    from avsi_gym.dvrk.crtk import CrtkArm
 
     try:
-        config = load_config(args.config)
+        config = with_ros_arguments(load_config(args.config), args)
     except ConfigError as exc:
         print(f"avsi-dvrk check: {exc}", file=sys.stderr)
         return 2
     for line in report_calibration(config):
         print(line)
     try:
-        clock = connect_clock(config)
+        bus, clock = connect(config)
     except ArmError as exc:
         print(f"FAIL ros: {exc}")
         return 1
-    print(f"ros master: {os.environ['ROS_MASTER_URI']}; clock: {clock.name}")
+    print(f"ros: {bus.where}; clock: {clock.name}")
     ok = True
     for name, arm_config in config.arms.items():
         try:
-            arm = CrtkArm.connect(name, arm_config.topics, config.master_uri, config.connect_timeout_s, clock=clock.now)
+            arm = CrtkArm.connect(name, arm_config.topics, bus, config.connect_timeout_s, clock=clock.now)
         except ArmError as exc:
             print(f"FAIL {name}: {exc}")
             ok = False
@@ -135,7 +135,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             arm.close()
     if not args.no_camera:
         try:
-            print("\n".join(report_camera(config)))
+            print("\n".join(report_camera(config, bus)))
         except (CameraError, ValueError) as exc:
             print(f"FAIL camera: {exc}")
             ok = False

@@ -28,6 +28,7 @@ import time
 from typing import Protocol
 
 from avsi_gym.dvrk.arm import ArmError
+from avsi_gym.dvrk.ros import Bus
 
 STALL_TIMEOUT_S = 30.0
 """Wall seconds without a clock message after which a sleep gives up: the simulator is gone.
@@ -120,18 +121,13 @@ class PublishedTime:
 
 
 class RosTopicClock:
-    """The time published on a ``rosgraph_msgs/Clock`` topic (a :class:`PublishedTime`). Call
-    :func:`~avsi_gym.dvrk.crtk_ros1.init_node` first; the constructor waits for the first message."""
+    """The time published on a ``rosgraph_msgs/Clock`` topic (a :class:`PublishedTime`) on
+    ``bus``; the constructor waits for the first message."""
 
-    def __init__(self, topic: str, timeout_s: float = 5.0, stall_timeout_s: float = STALL_TIMEOUT_S) -> None:
-        from avsi_gym.dvrk.crtk_ros1 import import_rospy
-
-        rospy = import_rospy()
-        import rosgraph_msgs.msg
-
+    def __init__(self, bus: Bus, topic: str, timeout_s: float = 5.0, stall_timeout_s: float = STALL_TIMEOUT_S) -> None:
         self.name, self.topic = f"ros topic {topic}", topic
         self.time = PublishedTime(f"the clock on {topic}", stall_timeout_s)
-        self._sub = rospy.Subscriber(topic, rosgraph_msgs.msg.Clock, lambda msg: self.time.advance_to(msg.clock.to_sec()), queue_size=10)
+        self._sub = bus.subscribe(topic, "rosgraph_msgs/Clock", lambda msg: self.time.advance_to(bus.seconds(msg.clock)), depth=10)
         if not self.time.wait_first(timeout_s):
             self.close()
             raise ClockStopped(f"nothing received on the clock topic {topic} within {timeout_s:.1f} s (is the sim-server running?)")
@@ -143,9 +139,13 @@ class RosTopicClock:
         self.time.sleep(seconds)
 
     def close(self) -> None:
-        self._sub.unregister()
+        self._sub.close()
 
 
-def open_clock(clock_topic: str | None, timeout_s: float) -> Clock:
-    """The wall clock, or the simulator's clock when the config names a ``clock_topic``."""
-    return WallClock() if clock_topic is None else RosTopicClock(clock_topic, timeout_s)
+def open_clock(bus: Bus | None, clock_topic: str | None, timeout_s: float) -> Clock:
+    """The wall clock, or the simulator's clock on ``bus`` when the config names a ``clock_topic``."""
+    if clock_topic is None:
+        return WallClock()
+    if bus is None:
+        raise ValueError(f"the clock topic {clock_topic} needs a ROS node (bus)")
+    return RosTopicClock(bus, clock_topic, timeout_s)

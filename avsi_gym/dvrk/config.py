@@ -17,14 +17,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, NoReturn
 
 import numpy as np
 
 from avsi_gym.dvrk.arm import RIGID_TOLERANCE
-from avsi_gym.dvrk.crtk_ros1 import CP_TYPES, CrtkTopics
+from avsi_gym.dvrk.crtk import CP_TYPES, CrtkTopics
+from avsi_gym.dvrk.ros import ROS_VERSIONS
 from avsi_gym.dvrk.safety import ArmLimits
 from avsi_gym.strict_yaml import YamlFileError, load_yaml
 from avsi_gym.validation import is_real
@@ -84,6 +85,16 @@ class DvrkConfig:
     shunt_od_m: float  # outer diameter of the shunt in PSM2's jaw, m
     time_limit_s: float  # the trial's time limit (the envs': 30 s)
     sim_namespace: str | None = None  # None: a robot; the sim-server's bench topics (reset, episode, verdict), see dvrk.sim_bench
+    ros_version: int = 1  # 1: rospy and a master; 2: DDS (dvrk.ros2)
+    domain_id: int | None = None  # ROS 2's DDS domain; None: $ROS_DOMAIN_ID, else 0
+    localhost_only: bool | None = None  # ROS 2: discovery on 127.0.0.1 only; None: as $ROS_AUTOMATIC_DISCOVERY_RANGE says
+
+    def open_bus(self, node_name: str = "avsi_dvrk"):
+        """This process's ROS node as the config says (:func:`avsi_gym.dvrk.ros.open_bus`)."""
+        from avsi_gym.dvrk.ros import open_bus
+
+        return open_bus(self.ros_version, master_uri=self.master_uri, domain_id=self.domain_id, localhost_only=self.localhost_only,
+                        timeout_s=self.connect_timeout_s, node_name=node_name)  # fmt: skip
 
     @property
     def control_period_s(self) -> float:
@@ -119,7 +130,13 @@ def parse_config(data: Any, source: str = "dvrk.yaml", path: Path | None = None)
     root = _Node(data, source, "")
     root.keys(required=("arms", "calibration", "camera", "fixed_points"), optional=("ros", "control", "task"))
     ros = root.child("ros", {})
-    ros.keys(optional=("master_uri", "connect_timeout_s", "clock_topic", "sim_namespace"))
+    ros.keys(optional=("version", "master_uri", "connect_timeout_s", "clock_topic", "sim_namespace", "domain_id", "localhost_only"))
+    version = ros.value.get("version", 1)
+    if version not in ROS_VERSIONS or isinstance(version, bool):
+        ros.fail(f"must be one of {', '.join(map(str, ROS_VERSIONS))}, got {version!r}", "version")
+    for key in ("domain_id", "localhost_only") if version == 1 else ("master_uri",):
+        if key in ros.value:
+            ros.fail(f"is for ROS {3 - version}, and this file says ros.version: {version}", key)
     control = root.child("control", {})
     control.keys(optional=("rate_hz", "stale_after_s"))
     rate_hz = control.number("rate_hz", 10.0, low=0.1, high=200.0, unit="Hz")
@@ -147,7 +164,35 @@ def parse_config(data: Any, source: str = "dvrk.yaml", path: Path | None = None)
         shunt_od_m=task.number("shunt_od_m", 0.014, low=0.002, high=0.03, unit="m"),
         time_limit_s=task.number("time_limit_s", 30.0, low=0.1, high=600.0, unit="s"),
         sim_namespace=_absolute_name(ros, "sim_namespace"),
+        ros_version=version,
+        domain_id=_domain_id(ros),
+        localhost_only=ros.flag("localhost_only", None),
     )
+
+
+def with_ros_arguments(config: DvrkConfig, args) -> DvrkConfig:
+    """``config`` with the command line's ``--ros``, ``--domain-id`` and ``--localhost-only``
+    (:func:`avsi_gym.dvrk.ros.add_ros_arguments`) in place of its ``ros`` entries."""
+    version = args.ros or config.ros_version
+    if version == 1 and (args.domain_id is not None or args.localhost_only):
+        raise ConfigError(f"{config.path or 'dvrk.yaml'}: --domain-id and --localhost-only are for ROS 2; pass --ros 2 (the config says ros.version: {config.ros_version})")
+    changes: dict[str, Any] = {"ros_version": version}
+    if version != config.ros_version:
+        changes.update(master_uri=None, domain_id=None, localhost_only=None)  # the other version's entries do not apply
+    if args.domain_id is not None:
+        changes["domain_id"] = args.domain_id
+    if args.localhost_only:
+        changes["localhost_only"] = True
+    return replace(config, **changes)
+
+
+def _domain_id(ros: _Node) -> int | None:
+    from avsi_gym.dvrk.ros2 import DOMAIN_ID_MAX
+
+    value = ros.value.get("domain_id")
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= DOMAIN_ID_MAX):
+        ros.fail(f"must be an integer in 0..{DOMAIN_ID_MAX} (ROS 2's DDS domain), got {value!r}", "domain_id")
+    return value
 
 
 def _absolute_name(ros: _Node, key: str) -> str | None:
@@ -257,6 +302,12 @@ class _Node:
         value = self._get(key, default)
         if value is not None and not isinstance(value, str):
             self.fail(f"must be a string, got {value!r}", key)
+        return value
+
+    def flag(self, key: str, default: Any = ...) -> Any:
+        value = self._get(key, default)
+        if value is not None and not isinstance(value, bool):
+            self.fail(f"must be true or false, got {value!r}", key)
         return value
 
     def number(self, key: str, default: float, low: float, high: float, unit: str) -> float:

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from avsi_gym.dvrk.arm import DISABLED, ENABLED, Arm, ArmState, pose, rotation_exp, rotation_vector
+from avsi_gym.dvrk.ros import add_ros_arguments
 
 DEFAULT_START = pose(np.diag([1.0, -1.0, -1.0]), [0.0, 0.0, -0.10])
 """A plausible tip pose in the PSM base frame: 10 cm down the shaft, z toward the tissue."""
@@ -132,13 +133,14 @@ class PsmModel:
 class FakePsmNode:
     """A :class:`PsmModel` behind the CRTK topics of one namespace."""
 
-    def __init__(self, model: PsmModel, namespace: str, cp_type: str = "PoseStamped") -> None:
-        from avsi_gym.dvrk.crtk_ros1 import CrtkArmServer, CrtkTopics, import_rospy
+    def __init__(self, bus, model: PsmModel, namespace: str, cp_type: str = "PoseStamped") -> None:
+        from avsi_gym.dvrk.crtk import CrtkArmServer, CrtkTopics
 
-        self.model, self._rospy, self._lock = model, import_rospy(), threading.Lock()
+        self.model, self._bus, self._lock = model, bus, threading.Lock()
         self.topics = CrtkTopics(namespace=namespace, cp_type=cp_type)
         locked = self._locked
         self._server = CrtkArmServer(
+            bus,
             self.topics,
             on_state_command=locked(model.command_state),
             on_move_cp=locked(model.move_cp),
@@ -157,9 +159,9 @@ class FakePsmNode:
 
     def spin(self, rate_hz: float, duration_s: float | None = None) -> None:
         """Step and publish at ``rate_hz`` until ROS shuts down (or ``duration_s`` passes)."""
-        rospy, period = self._rospy, 1.0 / rate_hz
+        period = 1.0 / rate_hz
         start = last = next_tick = time.monotonic()
-        while not rospy.is_shutdown() and (duration_s is None or last - start < duration_s):
+        while not self._bus.is_shutdown() and (duration_s is None or last - start < duration_s):
             now = time.monotonic()
             with self._lock:
                 self.model.step(now - last)
@@ -183,9 +185,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--position", type=float, nargs=3, default=list(DEFAULT_START[:3, 3]), metavar=("X", "Y", "Z"), help="start tip position, m")
     parser.add_argument("--duration", type=float, default=None, help="exit after this many seconds")
     parser.add_argument("--master-timeout", type=float, default=5.0)
+    add_ros_arguments(parser)
     args = parser.parse_args(argv)
 
-    from avsi_gym.dvrk.crtk_ros1 import ArmError, init_node
+    from avsi_gym.dvrk.arm import ArmError
+    from avsi_gym.dvrk.ros import open_bus
 
     namespace = args.ns if args.ns.startswith("/") else "/" + args.ns
     model = PsmModel(
@@ -196,11 +200,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         home_time_s=args.home_time,
     )
     try:
-        init_node(f"fake_{namespace.strip('/').replace('/', '_').lower()}", timeout_s=args.master_timeout)
+        bus = open_bus(args.ros, domain_id=args.domain_id, localhost_only=args.localhost_only, timeout_s=args.master_timeout,
+                       node_name=f"fake_{namespace.strip('/').replace('/', '_').lower()}")  # fmt: skip
     except ArmError as exc:
         print(f"fake_psm: {exc}", file=sys.stderr)
         return 1
-    node = FakePsmNode(model, namespace, args.cp_type)
+    node = FakePsmNode(bus, model, namespace, args.cp_type)
     print(f"fake_psm: serving {namespace} at {args.rate_hz:g} Hz", flush=True)
     try:
         node.spin(args.rate_hz, args.duration)

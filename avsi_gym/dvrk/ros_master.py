@@ -79,7 +79,7 @@ def start_master(master_uri: str, timeout_s: float = 10.0) -> subprocess.Popen |
     elsewhere is someone else's: this starts none there), a missing ``rosmaster`` or a
     master that does not come up (its port taken, its own error quoted).
     """
-    from avsi_gym.dvrk.crtk_ros1 import MasterUnreachable, wait_for_master
+    from avsi_gym.dvrk.ros1 import MasterUnreachable, wait_for_master
 
     if not is_loopback_uri(master_uri):
         raise MasterStartFailed(f"--start-master starts a master on 127.0.0.1 only; ROS_MASTER_URI is {master_uri}: unset it, or start that master")
@@ -106,7 +106,7 @@ def start_master(master_uri: str, timeout_s: float = 10.0) -> subprocess.Popen |
 
 
 def _wait_up(proc: subprocess.Popen, master_uri: str, timeout_s: float, errors) -> None:
-    from avsi_gym.dvrk.crtk_ros1 import MasterUnreachable, wait_for_master
+    from avsi_gym.dvrk.ros1 import MasterUnreachable, wait_for_master
 
     deadline = time.monotonic() + timeout_s
     while True:

@@ -179,7 +179,7 @@ def _tool_tracker(context: PolicyContext) -> DvrkToolTracker | None:
 class RecordingArm(Arm):
     """A dry run's arm: reads the real arm's state, records every command, sends none (not even holds).
 
-    ``enable``/``home`` record what :class:`~avsi_gym.dvrk.crtk_ros1.CrtkArm` would send
+    ``enable``/``home`` record what :class:`~avsi_gym.dvrk.crtk.CrtkArm` would send
     (enable unless ENABLED, home unless homed) and from then on the state reads ENABLED
     and homed, with the pose, jaw and stamps the real arm reports: the safety layer then
     judges each command as it would after that homing. What the dry run cannot show is

@@ -153,7 +153,7 @@ class SafetyLayer:
     """Checks and forwards the commands of several arms; holds them all on any failure.
 
     ``clock`` must be the clock of the arms' :attr:`ArmState.received`
-    (:func:`time.monotonic` for :class:`~avsi_gym.dvrk.crtk_ros1.CrtkArm`).
+    (:func:`time.monotonic` for :class:`~avsi_gym.dvrk.crtk.CrtkArm`).
     Use the arms through :meth:`arm` and the run inside ``with layer:``.
     """
 

@@ -22,27 +22,23 @@ import uuid
 from typing import Any
 
 from avsi_gym.dvrk.arm import ArmTimeout
+from avsi_gym.dvrk.ros import Bus
 
 
 class SimBench:
-    """The bench topics under ``namespace``; call :func:`~avsi_gym.dvrk.crtk_ros1.init_node` first."""
+    """The bench topics under ``namespace``, on ``bus`` (the run's node)."""
 
-    def __init__(self, namespace: str, timeout_s: float = 5.0) -> None:
-        from avsi_gym.dvrk.crtk_ros1 import import_rospy
-
-        rospy = import_rospy()
-        import std_msgs.msg
-
+    def __init__(self, bus: Bus, namespace: str, timeout_s: float = 5.0) -> None:
         self.namespace = namespace.rstrip("/")
-        self._String = std_msgs.msg.String
+        self._String = bus.message("std_msgs/String")
         self._cond = threading.Condition()
         self._episodes: list[dict[str, Any]] = []
         self._verdicts: list[dict[str, Any]] = []
         self._subs = [
-            rospy.Subscriber(f"{self.namespace}/episode", self._String, self._on(self._episodes), queue_size=10),
-            rospy.Subscriber(f"{self.namespace}/verdict", self._String, self._on(self._verdicts), queue_size=10),
+            bus.subscribe(f"{self.namespace}/episode", "std_msgs/String", self._on(self._episodes), qos="latched", depth=10),
+            bus.subscribe(f"{self.namespace}/verdict", "std_msgs/String", self._on(self._verdicts), qos="latched", depth=10),
         ]
-        self._reset_pub = rospy.Publisher(f"{self.namespace}/reset", self._String, queue_size=10)
+        self._reset_pub = bus.publisher(f"{self.namespace}/reset", "std_msgs/String", qos="events", depth=10)
         self._pubs = [self._reset_pub]
         try:
             self._wait_for_server(timeout_s)
@@ -65,7 +61,7 @@ class SimBench:
     def _wait_for_server(self, timeout_s: float) -> None:
         """A message published before the server's subscriber is connected is lost: wait for it."""
         deadline = time.monotonic() + timeout_s
-        while self._reset_pub.get_num_connections() == 0:
+        while self._reset_pub.subscriber_count() == 0:
             if time.monotonic() > deadline:
                 raise ArmTimeout(f"no sim-server listens on {self.namespace}/reset after {timeout_s:.1f} s (is it running? ros.sim_namespace right?)")
             time.sleep(0.02)
@@ -97,13 +93,13 @@ class SimBench:
 
     def close(self) -> None:
         for handle in (*self._subs, *self._pubs):
-            handle.unregister()
+            handle.close()
         self._subs, self._pubs = [], []
 
 
-def open_bench(namespace: str | None, timeout_s: float) -> SimBench | None:
+def open_bench(bus: Bus, namespace: str | None, timeout_s: float) -> SimBench | None:
     """The bench of a simulator's config, None for a robot's (``ros.sim_namespace: null``)."""
-    return None if namespace is None else SimBench(namespace, timeout_s)
+    return None if namespace is None else SimBench(bus, namespace, timeout_s)
 
 
 FAILURE_MODES = {

@@ -3,9 +3,10 @@
     avsi-dvrk sim-server --start-master --shunt-od-mm 8 --vessel-angle-deg 0 --seed 1 --write-config sim.yaml
     avsi-dvrk run --config sim.yaml --policy scripted --home      # again: the next episode
 
-It needs a ROS master: ``--start-master`` starts one on 127.0.0.1 when none answers
-at ``$ROS_MASTER_URI`` (default ``http://127.0.0.1:11311``) and stops it on exit
-(:mod:`avsi_gym.dvrk.ros_master`).
+On ROS 1 it needs a ROS master: ``--start-master`` starts one on 127.0.0.1 when none
+answers at ``$ROS_MASTER_URI`` (default ``http://127.0.0.1:11311``) and stops it on exit
+(:mod:`avsi_gym.dvrk.ros_master`). On ROS 2 (``--ros 2 [--domain-id N] [--localhost-only]``)
+it joins a DDS domain (:mod:`avsi_gym.dvrk.ros2`), and the config it writes says which.
 
 So everything ``avsi-dvrk run`` does on a robot (topics, messages, the
 enable/home handshake, calibration, camera images, the safety layer, timing)
@@ -79,6 +80,7 @@ import yaml
 
 from avsi_gym.dvrk.arm import DISABLED, ArmError, pose, rotation_exp, rotation_vector
 from avsi_gym.dvrk.fake_psm import PsmModel
+from avsi_gym.dvrk.ros import Bus, add_ros_arguments, open_bus, ros_where
 from avsi_gym.dvrk.ros_master import DEFAULT_MASTER_URI, start_master, stop_master
 from avsi_gym.motion import ARM_ACTION_DIM, jaw_to_action
 
@@ -170,8 +172,9 @@ class SimDvrk:
         """Where the bench's own topics live (clock, camera, reset, episode, verdict): ``ros.sim_namespace``."""
         return f"{self.prefix}/avsi_sim"
 
-    def config(self, master_uri: str | None) -> dict[str, Any]:
-        """A dvrk.yaml consistent with this server: transforms, topics, limits."""
+    def config(self, bus: Bus | None = None) -> dict[str, Any]:
+        """A dvrk.yaml consistent with this server on ``bus``: transforms, topics, limits
+        (without a bus: the ROS entries left to the reader's defaults)."""
         base, sim = self.base, self.base.sim
         centre = np.asarray(base.scene.vessel.rim_centre)
         T_cam_world = np.linalg.inv(self.T_world_cam)
@@ -195,7 +198,7 @@ class SimDvrk:
             }
         fixed_cam = sim.holder_points() @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
         return {
-            "ros": {"master_uri": master_uri, "connect_timeout_s": 10.0, "clock_topic": self.topic("clock"), "sim_namespace": self.bench_namespace()},
+            "ros": {**(ros_where(bus) if bus else {}), "connect_timeout_s": 10.0, "clock_topic": self.topic("clock"), "sim_namespace": self.bench_namespace()},
             "control": {"rate_hz": round(1.0 / base.control_dt, 6), "stale_after_s": 0.25},
             "arms": arms,
             "task": {"shunt_od_m": float(base.scene.shunt.outer_diameter), "time_limit_s": float(base.time_limit_s)},
@@ -312,7 +315,7 @@ class SimDvrk:
             out[n] = (T @ sim.tip_pose(n), T @ pose(sim.arms[n].R_set, sim.arms[n].p_set), sim.jaw_angle(n), T[:3, :3] @ forces[n])
         return out
 
-    # ---- commands (rospy threads) ---------------------------------------------
+    # ---- commands (the bus's threads) ---------------------------------------------
 
     def on_pose(self, arm: str, T_base_tip: np.ndarray) -> None:
         with self.lock:
@@ -339,44 +342,39 @@ class SimDvrk:
 
     # ---- ROS ------------------------------------------------------------------
 
-    def serve(self, on_verdict=None, on_episode=None) -> None:
-        """Subscribe, publish, and run the control loop until ROS shuts down (or it fails)."""
-        from avsi_gym.dvrk.crtk_ros1 import import_rospy
-
-        rospy = import_rospy()
-        import std_msgs.msg
-
+    def serve(self, bus: Bus, on_verdict=None, on_episode=None) -> None:
+        """Subscribe, publish, and run the control loop on ``bus`` until it shuts down (or it fails)."""
+        self.bus = bus
         servers = {n: self._arm_server(n) for n in ARMS}
-        camera_pubs = {k: rospy.Publisher(self.topic(f"camera/{k}"), cls, queue_size=1, latch=True) for k, cls in (
-            ("rgb", _msg("sensor_msgs", "Image")), ("depth", _msg("sensor_msgs", "Image")), ("camera_info", _msg("sensor_msgs", "CameraInfo")))}  # fmt: skip
-        verdict_pub = rospy.Publisher(self.topic("verdict"), std_msgs.msg.String, queue_size=1, latch=True)
-        self._episode_pub = rospy.Publisher(self.topic("episode"), std_msgs.msg.String, queue_size=10, latch=True)
-        self._episode_pub.publish(std_msgs.msg.String(data=json.dumps(self.episode_record)))
-        reset_sub = rospy.Subscriber(self.topic("reset"), std_msgs.msg.String, lambda m: self.on_reset(m.data), queue_size=10)
-        self._Clock = _msg("rosgraph_msgs", "Clock")
-        self._clock_pub = rospy.Publisher(self.topic("clock"), self._Clock, queue_size=10)
+        camera_pubs = {k: bus.publisher(self.topic(f"camera/{k}"), ros_type, qos="latched") for k, ros_type in (
+            ("rgb", "sensor_msgs/Image"), ("depth", "sensor_msgs/Image"), ("camera_info", "sensor_msgs/CameraInfo"))}  # fmt: skip
+        verdict_pub = bus.publisher(self.topic("verdict"), "std_msgs/String", qos="latched")
+        self._String = bus.message("std_msgs/String")
+        self._episode_pub = bus.publisher(self.topic("episode"), "std_msgs/String", qos="latched", depth=10)
+        self._episode_pub.publish(self._String(data=json.dumps(self.episode_record)))
+        reset_sub = bus.subscribe(self.topic("reset"), "std_msgs/String", lambda m: self.on_reset(m.data), qos="events", depth=10)
+        self._Clock = bus.message("rosgraph_msgs/Clock")
+        self._clock_pub = bus.publisher(self.topic("clock"), "rosgraph_msgs/Clock", depth=10)
         self._stop = threading.Event()
         publisher = threading.Thread(target=self._publish_loop, args=(servers,), daemon=True)
         publisher.start()
         try:
             self._control_loop(camera_pubs, verdict_pub, on_verdict, on_episode)
         finally:
-            reset_sub.unregister()
+            reset_sub.close()
             self._stop.set()  # a dead simulation must not keep publishing its last state as fresh
             publisher.join(timeout=1.0)
 
     def _control_loop(self, camera_pubs, verdict_pub, on_verdict, on_episode) -> None:
         from avsi_gym.dvrk.camera import encode_camera_info, encode_image
-        from avsi_gym.dvrk.crtk_ros1 import import_rospy
 
-        rospy = import_rospy()
-        import std_msgs.msg
-
+        bus = self.bus
+        Image, Info = bus.message("sensor_msgs/Image"), bus.message("sensor_msgs/CameraInfo")
         dt = self.base.control_dt
         next_tick = last_frame = time.monotonic()
         last_frame -= self.camera_period_s
         verdict_sent = False
-        while not rospy.is_shutdown():
+        while not bus.is_shutdown():
             answer = self.serve_reset()
             if answer is not None:
                 verdict_sent = False  # a new episode has no verdict yet; a kept one had none
@@ -384,20 +382,20 @@ class SimDvrk:
             now = time.monotonic()
             if now - last_frame >= self.camera_period_s:
                 frame = self.base.workspace_frame(self.camera_rng)
-                stamp = rospy.Time.now()
+                stamp = bus.stamp()
                 h, w = frame.depth.shape
-                camera_pubs["rgb"].publish(encode_image(frame.rgb, "rgb8", stamp))
-                camera_pubs["depth"].publish(encode_image(frame.depth.astype(np.float32), "32FC1", stamp))
-                camera_pubs["camera_info"].publish(encode_camera_info(frame.K, w, h, stamp))
+                camera_pubs["rgb"].publish(encode_image(frame.rgb, "rgb8", Image, stamp))
+                camera_pubs["depth"].publish(encode_image(frame.depth.astype(np.float32), "32FC1", Image, stamp))
+                camera_pubs["camera_info"].publish(encode_camera_info(frame.K, w, h, Info, stamp))
                 last_frame = now
             if answer is not None:  # after the new scene's state and frame are out
-                self._episode_pub.publish(std_msgs.msg.String(data=json.dumps(answer)))
+                self._episode_pub.publish(self._String(data=json.dumps(answer)))
                 if on_episode is not None:
                     on_episode(answer)
             self.tick(dt)
-            self._advance_clock(rospy, dt)
+            self._advance_clock(dt)
             if self.verdict is not None and not verdict_sent:
-                verdict_pub.publish(std_msgs.msg.String(data=json.dumps(self.verdict)))
+                verdict_pub.publish(self._String(data=json.dumps(self.verdict)))
                 verdict_sent = True
                 if on_verdict is not None:
                     on_verdict(self.verdict)
@@ -406,16 +404,16 @@ class SimDvrk:
                 next_tick = time.monotonic()
             time.sleep(max(next_tick - time.monotonic(), 0.0))
 
-    def _advance_clock(self, rospy, dt: float) -> None:
+    def _advance_clock(self, dt: float) -> None:
         """Simulated time moves one control step per loop, however long the loop took."""
         with self.lock:
             self.sim_time += dt
-            now = rospy.Time.from_sec(self.sim_time)
+            now = self.bus.stamp(self.sim_time)
         self._clock_pub.publish(self._Clock(clock=now))
 
     def _arm_server(self, n: str):
         """Arm ``n``'s CRTK topics; motion and jaw commands go to the env's goals, either kind."""
-        from avsi_gym.dvrk.crtk_ros1 import CrtkArmServer, CrtkTopics
+        from avsi_gym.dvrk.crtk import CrtkArmServer, CrtkTopics
 
         model = self.arms[n].model
 
@@ -424,6 +422,7 @@ class SimDvrk:
                 model.command_state(command)
 
         return CrtkArmServer(
+            self.bus,
             CrtkTopics(namespace=self.namespace(n)),
             on_state_command=state_command,
             on_move_cp=lambda T: self.on_pose(n, T),
@@ -434,24 +433,16 @@ class SimDvrk:
         )
 
     def _publish_loop(self, servers: dict[str, Any]) -> None:
-        from avsi_gym.dvrk.crtk_ros1 import import_rospy
-
-        rospy = import_rospy()
         period = 1.0 / self.publish_hz
-        while not rospy.is_shutdown() and not self._stop.is_set():
+        while not self.bus.is_shutdown() and not self._stop.is_set():
             with self.lock:
                 snapshot = dict(self._snapshot)
                 ops = {n: (s.model.state, s.model.homed, s.model.busy) for n, s in self.arms.items()}
-                stamp = rospy.Time.from_sec(self.sim_time)  # the robot's stamps are on its (simulated) clock
+                stamp = self.bus.stamp(self.sim_time)  # the robot's stamps are on its (simulated) clock
             for n in ARMS:
                 T_meas, T_set, jaw, force = snapshot[n]
                 servers[n].publish(T_meas, T_set, jaw, *ops[n], stamp=stamp, force_base=force)
             time.sleep(period)
-
-
-def _msg(package: str, name: str):
-    module = __import__(f"{package}.msg", fromlist=[name])
-    return getattr(module, name)
 
 
 def _unit_clip(a: np.ndarray) -> np.ndarray:
@@ -475,23 +466,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--prefix", default="", help="namespace prefix of every topic, e.g. /sim (default: /PSM1, /PSM2, /avsi_sim)")
     parser.add_argument("--time-limit-s", type=positive_float, default=None, help="the env's time limit (default: its own, 30 s)")
     parser.add_argument("--camera-period", type=positive_float, default=1.0, help="seconds between rendered camera frames")
+    add_ros_arguments(parser)
     parser.add_argument("--master-timeout", type=positive_float, default=5.0)
     parser.add_argument("--start-master", action="store_true",
-                        help=f"start a ROS master on 127.0.0.1 (at $ROS_MASTER_URI, default {DEFAULT_MASTER_URI}) unless one answers there; it stops with the server")  # fmt: skip
+                        help=f"ROS 1: start a ROS master on 127.0.0.1 (at $ROS_MASTER_URI, default {DEFAULT_MASTER_URI}) unless one answers there; it stops with the server")  # fmt: skip
     args = parser.parse_args(argv)
     if args.prefix and not args.prefix.startswith("/"):
         parser.error(f"--prefix must start with '/', got {args.prefix!r}")
+    if args.start_master and args.ros == 2:
+        parser.error("--start-master is for ROS 1; ROS 2 has no master (participants find each other in their DDS domain)")
     # SIGTERM (kill, timeout, a scheduler) ends the server through its clean-up, so the master it started goes too
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     own_master = None
     try:
         try:
             own_master, uri = _master(args)
-            master = _init_node(uri, args.master_timeout)
+            bus = open_bus(args.ros, master_uri=uri, domain_id=args.domain_id, localhost_only=args.localhost_only,
+                           timeout_s=args.master_timeout, node_name="avsi_sim_dvrk")  # fmt: skip
         except ArmError as exc:
             print(f"sim-server: {exc}", file=sys.stderr)
             return 1
-        return _serve(args, master)
+        return _serve(args, bus)
     finally:
         stop_master(own_master)
 
@@ -506,22 +501,16 @@ def _master(args: argparse.Namespace):
     return proc, uri
 
 
-def _init_node(uri: str | None, timeout_s: float) -> str:
-    from avsi_gym.dvrk.crtk_ros1 import init_node
-
-    return init_node("avsi_sim_dvrk", master_uri=uri, timeout_s=timeout_s)
-
-
-def _serve(args: argparse.Namespace, master: str) -> int:
+def _serve(args: argparse.Namespace, bus: Bus) -> int:
     server = SimDvrk(args.shunt_od_mm, args.vessel_angle_deg, args.seed, prefix=args.prefix, camera_period_s=args.camera_period, time_limit_s=args.time_limit_s)
-    text = yaml.safe_dump(server.config(master), sort_keys=False)
+    text = yaml.safe_dump(server.config(bus), sort_keys=False)
     if args.write_config:
         args.write_config.write_text(f"# written by avsi-dvrk sim-server (seed {args.seed}); see avsi_gym/dvrk/dvrk.example.yaml\n{text}")
         print(f"sim-server: wrote {args.write_config}", flush=True)
     else:
         print(text, flush=True)
     names = ", ".join(server.namespace(n) for n in ARMS)
-    print(f"sim-server: serving {names} and {server.topic('camera')} on {master}", flush=True)
+    print(f"sim-server: serving {names} and {server.topic('camera')} on {bus.where}", flush=True)
 
     def report(verdict: dict) -> None:
         print(f"sim-server: verdict {json.dumps(verdict)}", flush=True)
@@ -531,7 +520,7 @@ def _serve(args: argparse.Namespace, master: str) -> int:
         print(f"sim-server: episode {record['episode']} (seed {record['seed']}) {how}", flush=True)
 
     try:
-        server.serve(on_verdict=report, on_episode=new_episode)
+        server.serve(bus, on_verdict=report, on_episode=new_episode)
     except KeyboardInterrupt:
         pass
     finally:
