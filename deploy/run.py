@@ -159,6 +159,10 @@ def _run(args, config, context, policy) -> int:
     print(f"avsi-dvrk run: {summary['status']}: {summary['detail']} ({summary['ticks']} ticks, {summary['wall_time_s']:.1f} s)", flush=True)
     for r in summary["refusals"]:
         print(f"  refused: {r['arm']} {r['command']} by {r['rule']}: {r['detail']}")
+    if summary.get("tick_timing"):
+        from avsi_gym.dvrk.replay import tick_timing_line
+
+        print(f"avsi-dvrk run: {tick_timing_line(summary['tick_timing'])}")
     if summary.get("tool_tracking"):
         from avsi_gym.dvrk.tool_tracking import tracking_line
 

@@ -180,6 +180,10 @@ def test_scripted_trials_in_a_row_against_the_simulator_each_get_a_fresh_episode
         assert verdict["shunt_od_mm"] == pytest.approx(8.0)
         assert summary["verdict"] == verdict  # the runner read the same verdict
         assert "avsi-dvrk run: verdict: SUCCESS (the simulator's, episode" in out.stdout and f"log: {run_dir}" in out.stdout, out.stdout
+        timing = summary["tick_timing"]  # every tick timed, and spaced by the period on the simulator's clock
+        assert timing["ticks"] == summary["ticks"] == len(_events(run_dir, "tick_work")[0]["work_s"])
+        assert timing["period_ms"] == pytest.approx(40.0) and timing["interval_ms"]["p50"] == pytest.approx(40.0, abs=1.0)
+        assert "ticks every 40 ms: work p50" in out.stdout
         assert {"PSM1/servo_cp", "PSM2/servo_cp", "PSM2/jaw/move_jp", "PSM1/hold"} <= set(recorder.seen)
         # measured_cf carries the simulator's grip loads: PSM1 holds the stretched rim (a few N), PSM2
         # pushes the 8 mm shunt in (about 1 N at the ticks' samples).

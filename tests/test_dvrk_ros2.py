@@ -203,9 +203,10 @@ def test_a_latched_topic_reaches_a_subscriber_that_joins_later(ros2):
         pub.close()
 
 
-def test_events_arrive_in_order_and_counts_see_each_other(ros2, procs):
+def test_events_arrive_in_order_and_counts_see_each_other(ros2):
     """Across processes: a subprocess publishes 50 numbered commands; none is lost or reordered,
-    and both ends count the other as matched."""
+    both ends count the other as matched, and its exit hands the callback nothing (DDS tells the
+    reader its writer is gone with a sample that carries no message)."""
     topic = f"{ros2.namespace('events')}/cmd"
     got, sub = _collect(ros2.bus, topic, "std_msgs/String", "events", depth=100)
     code = (
@@ -218,15 +219,19 @@ def test_events_arrive_in_order_and_counts_see_each_other(ros2, procs):
         "print('matched', pub.subscriber_count(), flush=True)\n"
         "String = bus.message('std_msgs/String')\n"
         "for i in range(50): pub.publish(String(data=str(i)))\n"
-        "time.sleep(30)\n"
+        "time.sleep(1.0)\n"
     )
-    ros2.start("events_publisher", [sys.executable, "-c", code], "matched 1")
+    proc = ros2.start("events_publisher", [sys.executable, "-c", code], "matched 1")
     try:
         wait_for(lambda: len(got) == 50, 10.0, "50 commands")
-        assert [m.data for m in got] == [str(i) for i in range(50)]
         assert sub.publisher_count() == 1
+        proc.wait(timeout=30)
+        wait_for(lambda: sub.publisher_count() == 0, 10.0, "the writer's departure")
+        time.sleep(0.3)
+        assert [m.data for m in got] == [str(i) for i in range(50)]
     finally:
         sub.close()
+        ros2.kill_all()
 
 
 def test_a_frame_of_megabytes_arrives_whole(ros2):

@@ -241,3 +241,16 @@ def test_the_runner_refuses_a_context_that_allows_privileged_sensors(bench, tmp_
     with pytest.raises(RunnerError, match="no privileged sensor.*tool_offset, jaw_offset"):
         Runner(config, arms, StillCamera(frame), perception, ScriptedPolicy.for_env(context), context,
                RunLog(tmp_path / "run", None))  # fmt: skip
+
+
+def test_tick_timing_summarises_work_and_spacing():
+    from avsi_gym.dvrk.runner import tick_timing
+
+    work = [0.010] * 97 + [0.020, 0.030, 0.050]
+    clock_t = [0.04 * i for i in range(99)] + [0.04 * 98 + 0.08]  # the last tick came two periods after the one before
+    timing = tick_timing(work, clock_t, 0.04, paced_s=[0.0] * 98 + [0.03, 0.01])
+    assert timing["ticks"] == 100 and timing["period_ms"] == 40.0 and timing["paced"] == 2
+    assert timing["work_ms"]["p50"] == pytest.approx(10.0) and timing["work_ms"]["max"] == pytest.approx(50.0)
+    assert timing["work_over_period"] == 1 and timing["late"] == 1
+    assert timing["interval_ms"]["p50"] == pytest.approx(40.0) and timing["interval_ms"]["max"] == pytest.approx(80.0)
+    assert tick_timing([], [], 0.04) is None

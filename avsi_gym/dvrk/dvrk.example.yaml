@@ -4,7 +4,12 @@
 # replace every number with your own set-up's measurements.
 
 ros:
-  master_uri: null            # null: use $ROS_MASTER_URI (e.g. http://127.0.0.1:11311)
+  version: 1                  # 1: ROS 1 (rospy, a master); 2: ROS 2 over DDS (Cyclone DDS, no rclpy needed;
+                              # pip install -e '.[ros2]'); avsi-dvrk check/run --ros 2 overrides it
+  master_uri: null            # ROS 1 only. null: use $ROS_MASTER_URI (e.g. http://127.0.0.1:11311)
+  # domain_id: 0              # ROS 2 only: the DDS domain (default: $ROS_DOMAIN_ID, else 0)
+  # localhost_only: false     # ROS 2 only: discovery and traffic on 127.0.0.1 (default: as
+                              # $ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST says)
   connect_timeout_s: 5.0      # give up on the master and on each arm after this long
   clock_topic: null           # null on a robot (the wall clock); the sim-server's config names its
                               # rosgraph_msgs/Clock topic, so the run ticks on simulated time

@@ -44,6 +44,9 @@ def describe(summary: dict[str, Any], events: list[dict[str, Any]]) -> list[str]
         f"{'DRY RUN, ' if summary.get('dry_run') else ''}{len(ticks)} ticks, policy time {summary.get('policy_time_s', 0):.2f} s, "
         f"wall {summary.get('wall_time_s', 0):.1f} s, final stage {summary.get('stage')}",
     ]
+    timing = summary.get("tick_timing")
+    if timing:
+        lines.append(tick_timing_line(timing))
     est = summary.get("estimate")
     if est:
         lines.append(f"rim: found {est['found']}, centre {np.round(np.multiply(est['centre'], 1e3), 1).tolist()} mm, radius {est['radius'] * 1e3:.2f} mm")
@@ -55,6 +58,16 @@ def describe(summary: dict[str, Any], events: list[dict[str, Any]]) -> list[str]
     if "verdict" in summary:  # runs logged before verdicts were kept have none
         lines.append(f"verdict: {verdict_line(summary)}")
     return lines
+
+
+def tick_timing_line(timing: dict[str, Any]) -> str:
+    """The ticks' timing (``runner.tick_timing``) in one line."""
+    work, interval = timing["work_ms"], timing.get("interval_ms") or {}
+    text = (f"ticks every {timing['period_ms']:g} ms: work p50 {work['p50']:.1f}, p90 {work['p90']:.1f}, p99 {work['p99']:.1f}, "
+            f"max {work['max']:.1f} ms ({timing['work_over_period']} over the period, {timing.get('paced', 0)} paced to the speed limits)")  # fmt: skip
+    if interval:
+        text += f"; interval p50 {interval['p50']:.1f}, max {interval['max']:.1f} ms ({timing['late']} late)"
+    return text
 
 
 def overview(run_dir: Path, events: list[dict[str, Any]], summary: dict[str, Any]) -> np.ndarray:

@@ -114,18 +114,37 @@ def time_msg(t: float):
     return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
+_domains: dict[int, tuple[Any, bool]] = {}
+_domains_lock = threading.Lock()
+
+
+def _domain(domain_id: int, localhost_only: bool):
+    """This process's Cyclone DDS domain ``domain_id``, configured once (Cyclone allows one per id)."""
+    from cyclonedds.domain import Domain
+
+    with _domains_lock:
+        if domain_id not in _domains:
+            _domains[domain_id] = (Domain(domain_id, domain_config(localhost_only)), localhost_only)
+        domain, configured = _domains[domain_id]
+    if configured != localhost_only:
+        raise ArmError(f"DDS domain {domain_id} is already configured here with localhost_only={configured}; it cannot also be {localhost_only}")
+    return domain
+
+
 class _Publication:
     def __init__(self, name: str, writer) -> None:
         self.name, self._writer = name, writer
 
     def publish(self, msg: Any) -> None:
+        if self._writer is None:
+            raise ArmError(f"{self.name}: this publisher was closed")
         self._writer.write(msg)
 
     def subscriber_count(self) -> int:
         return int(self._writer.get_publication_matched_status().current_count)
 
     def close(self) -> None:
-        self._writer = None  # the participant deletes its entities when it goes; a writer of ours has no other owner
+        self._writer = None  # the last reference: cyclonedds deletes the DDS writer with its Python object
 
 
 class _Subscription:
@@ -170,6 +189,7 @@ class _Dispatcher:
         self._thread.join(timeout=2 * _POLL_S + 1.0)
 
     def _run(self) -> None:
+        from cyclonedds.internal import InvalidSample
         from cyclonedds.util import duration
 
         timeout = duration(seconds=_POLL_S)
@@ -184,6 +204,8 @@ class _Dispatcher:
                     LOG.warning("ROS 2: reading %s failed: %s", reader.topic.name, exc)
                     continue
                 for sample in samples:
+                    if isinstance(sample, InvalidSample):
+                        continue  # a writer went away or disposed its instance: no message, nothing to hand on
                     try:
                         callback(sample)
                     except Exception:  # noqa: BLE001 - as rospy: a failing callback is logged, the node goes on
@@ -202,14 +224,14 @@ class Ros2Bus(Bus):
 
     def __init__(self, domain_id: int, localhost_only: bool, node_name: str = "avsi_dvrk") -> None:
         import_cyclonedds()
-        from cyclonedds.domain import Domain, DomainParticipant
+        from cyclonedds.domain import DomainParticipant
 
         if not 0 <= domain_id <= DOMAIN_ID_MAX:
             raise ValueError(f"a ROS 2 domain id must be in 0..{DOMAIN_ID_MAX}, got {domain_id}")
         self.domain_id, self.localhost_only, self.node_name = domain_id, localhost_only, node_name
         scope = "127.0.0.1 only" if localhost_only else ("$CYCLONEDDS_URI" if os.environ.get("CYCLONEDDS_URI") else "Cyclone DDS's default interface")
         self.where = f"ROS 2 (DDS domain {domain_id}, {scope})"
-        self._domain = Domain(domain_id, domain_config(localhost_only))  # kept for the participant's life
+        self._domain = _domain(domain_id, localhost_only)
         self.participant = DomainParticipant(domain_id)
         self._topics: dict[tuple[str, type], Any] = {}
         self._lock = threading.Lock()

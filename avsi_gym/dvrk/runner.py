@@ -239,6 +239,31 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def tick_timing(work_s: list[float], clock_t: list[float], period_s: float, paced_s: list[float] | None = None) -> dict[str, Any] | None:
+    """How the ticks kept time: the wall time each worked (``work``: reading the states to the last
+    publish, which must stay under the period; the pacing's waits for the speed limits are not
+    work, ``paced`` counts the ticks that waited), and the spacing of their starts on the run's
+    clock (``interval``; ``late``: spacings over 1.5 periods), in milliseconds."""
+    if not work_s:
+        return None
+
+    def spread(values_s) -> dict[str, float]:
+        ms = np.asarray(values_s, dtype=np.float64) * 1e3
+        return {"p50": round(float(np.median(ms)), 3), "p90": round(float(np.percentile(ms, 90)), 3),
+                "p99": round(float(np.percentile(ms, 99)), 3), "max": round(float(ms.max()), 3)}  # fmt: skip
+
+    intervals = np.diff(clock_t)
+    return {
+        "ticks": len(work_s),
+        "period_ms": round(period_s * 1e3, 3),
+        "work_ms": spread(work_s),
+        "work_over_period": int(np.sum(np.asarray(work_s) > period_s)),
+        "paced": int(np.sum(np.asarray(paced_s) > 0)) if paced_s is not None else 0,
+        "interval_ms": spread(intervals) if len(intervals) else None,
+        "late": int(np.sum(intervals > 1.5 * period_s)),
+    }
+
+
 class RunLog:
     """The run folder: ``frames/NNNNNN.npz``, ``log.jsonl``, ``config.yaml``, ``summary.json``."""
 
@@ -325,6 +350,10 @@ class Runner:
         self.rng = np.random.default_rng(seed)
         self.period_s = config.control_period_s
         self.ticks = 0
+        self.tick_work_s: list[float] = []  # wall seconds each tick worked, from reading the states to the last publish
+        self.tick_paced_s: list[float] = []  # wall seconds each tick waited before a command to keep to the speed limits
+        self._paced_s = 0.0
+        self.tick_clock_t: list[float] = []  # the run's clock at each tick's start
         self.stage = "dilation"
         self.estimate: RimEstimate | None = None
         self.frame: RGBDFrame | None = None  # the one camera frame: the rim and the tools are measured in it
@@ -352,6 +381,7 @@ class Runner:
             self.layer.hold_all(f"run ended: {status}")
             for r in self.layer.refusals:
                 self.log.write("refusal", time=r.time, arm=r.arm, command=r.command, rule=r.rule, detail=r.detail)
+            self.log.write("tick_work", work_s=np.round(self.tick_work_s, 6), paced_s=np.round(self.tick_paced_s, 6))
             self.log.write("end", status=status, detail=detail)
         verdict = self._verdict(status)
         summary = self.log.summary(
@@ -367,6 +397,7 @@ class Runner:
             policy_time_s=self.ticks * self.context.control_dt,
             clock_time_s=self.clock() - t0,  # on the run's clock: the simulator's time against a sim-server
             wall_time_s=time.monotonic() - wall0,
+            tick_timing=tick_timing(self.tick_work_s, self.tick_clock_t, self.period_s, self.tick_paced_s),
             started_utc=started.isoformat(),
             estimate=None if self.estimate is None else estimate_record(self.estimate),
             tool_tracking=None if self.tool_tracker is None or self.tool_tracker.result is None else self.tool_tracker.record(),
@@ -412,6 +443,7 @@ class Runner:
             self.ticks += 1
 
     def _tick(self, mapper: ActionMapper, tracker: StageTracker) -> tuple[str, str] | None:
+        work_started, clock_t, self._paced_s = time.perf_counter(), self.clock(), 0.0
         states = self._states()
         T_world_tip = {n: self.calib.to_world(n, s.T_base_tip) for n, s in states.items()}
         jaws = {n: float(s.jaw) for n, s in states.items()}
@@ -432,6 +464,7 @@ class Runner:
             "tick",
             tick=self.ticks,
             t=t_policy,
+            clock_t=clock_t,  # the run's clock at the tick's start (a sim-server's simulated time)
             stage=self.stage,
             obs=obs,
             action=action,
@@ -442,6 +475,10 @@ class Runner:
         if commands and self.confirm is not None and not self.confirm(self._describe(commands, T_world_tip)):
             return "declined", f"motion of tick {self.ticks} declined at the terminal"
         self._send(commands)
+        # states, observation, policy, safety layer, publish; not the pacing's wait for the speed limit
+        self.tick_work_s.append(time.perf_counter() - work_started - self._paced_s)
+        self.tick_paced_s.append(self._paced_s)
+        self.tick_clock_t.append(clock_t)
         return None
 
     # ---- pieces -------------------------------------------------------------
@@ -549,7 +586,9 @@ class Runner:
         )
         wait = self._sent_at[arm] + need - self.clock()
         if wait > 0:
+            started = time.perf_counter()
             self.sleep(wait)
+            self._paced_s += time.perf_counter() - started
 
     @staticmethod
     def _describe(commands: list[dict[str, Any]], T_world_tip: Mapping[str, np.ndarray]) -> str:
