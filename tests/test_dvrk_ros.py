@@ -98,7 +98,8 @@ def test_move_cp_converges_at_bounded_speed(node):
         end = arm.state().T_base_tip
         np.testing.assert_allclose(end, goal, atol=1e-6)
         assert elapsed >= np.linalg.norm(goal[:3, 3] - start[:3, 3]) / 0.02 * 0.9  # not faster than 20 mm/s
-        np.testing.assert_allclose(arm.state().T_base_setpoint, goal, atol=1e-6)
+        # setpoint_cp is its own stream: its last sample may land just after operating_state says idle
+        wait_for(lambda: np.allclose(arm.state().T_base_setpoint, goal, atol=1e-6), 2.0, "the setpoint at the goal")
     finally:
         arm.close()
 
