@@ -249,6 +249,24 @@ def test_a_frame_of_megabytes_arrives_whole(ros2):
         pub.close()
 
 
+def test_an_idle_bus_sleeps():
+    """With nothing left to read (every subscription closed, an image one's thread ended too) the
+    dispatch threads wait: Cyclone's wait on an empty waitset returns at once, which once spun a core."""
+    from avsi_gym.dvrk.ros2 import Ros2Bus
+
+    bus = Ros2Bus(DOMAIN_ID_MAX - 1, localhost_only=True)  # a domain of its own, so nothing arrives
+    try:
+        for ros_type in ("std_msgs/String", "sensor_msgs/Image"):
+            bus.subscribe("/idle/topic", ros_type, lambda m: None).close()
+        threads = {t.name for t in threading.enumerate()}
+        assert "avsi-ros2-dispatch" in threads and "avsi-ros2-/idle/topic" not in threads
+        cpu, wall = time.process_time(), time.monotonic()
+        time.sleep(1.0)
+        assert time.process_time() - cpu < 0.3 * (time.monotonic() - wall)
+    finally:
+        bus.close()
+
+
 # ---- choosing ROS 2 -------------------------------------------------------------------------
 
 

@@ -35,6 +35,7 @@ import math
 import os
 import threading
 import time
+import weakref
 from collections.abc import Callable
 from typing import Any
 
@@ -148,8 +149,9 @@ class _Publication:
 
 
 class _Subscription:
-    def __init__(self, name: str, dispatcher: _Dispatcher, readers: list[tuple[Any, Any]]) -> None:
+    def __init__(self, name: str, dispatcher: _Dispatcher, readers: list[tuple[Any, Any]], own_dispatcher: bool = False) -> None:
         self.name, self._dispatcher, self._readers = name, dispatcher, readers  # (read condition, DDS reader) pairs
+        self._own_dispatcher = own_dispatcher
 
     def publisher_count(self) -> int:
         """Writers matched to any of its readers (a latched subscription's two see the same writers)."""
@@ -158,17 +160,23 @@ class _Subscription:
     def close(self) -> None:
         self._dispatcher.detach([c for c, _ in self._readers])
         self._readers = []
+        if self._own_dispatcher:
+            self._dispatcher.close()
 
 
 class _Dispatcher:
     """A thread that waits on its readers' conditions and hands each new sample to its callback."""
 
     def __init__(self, participant, name: str) -> None:
-        from cyclonedds.core import WaitSet
+        from cyclonedds.core import GuardCondition, WaitSet
 
         self._lock = threading.Lock()
         self._readers: dict[Any, tuple[Any, Callable[[Any], None], int]] = {}  # condition -> reader, callback, depth
         self._waitset = WaitSet(participant)
+        # Never empty: Cyclone's wait on a waitset with nothing attached returns at once (a busy loop
+        # that took a core); the guard also wakes the thread when it is closed.
+        self._wake = GuardCondition(participant)
+        self._waitset.attach(self._wake)
         self._closed = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
@@ -186,6 +194,7 @@ class _Dispatcher:
 
     def close(self) -> None:
         self._closed.set()
+        self._wake.set(True)
         self._thread.join(timeout=2 * _POLL_S + 1.0)
 
     def _run(self) -> None:
@@ -236,7 +245,7 @@ class Ros2Bus(Bus):
         self._topics: dict[tuple[str, type], Any] = {}
         self._lock = threading.Lock()
         self._shared = _Dispatcher(self.participant, "avsi-ros2-dispatch")
-        self._dispatchers = [self._shared]
+        self._dispatchers: weakref.WeakSet[_Dispatcher] = weakref.WeakSet([self._shared])  # the shared one and each image subscription's
         self._closed = threading.Event()
 
     @classmethod
@@ -268,18 +277,18 @@ class Ros2Bus(Bus):
 
         dds_topic = self._topic(topic, ros_type)
         kinds = {"stream": [(False, False)], "events": [(True, False)], "latched": [(True, True), (True, False)]}[check_qos(qos)]
-        dispatcher = self._shared
-        if ros_type.replace("/msg/", "/") in _OWN_THREAD_TYPES:
+        dispatcher, own = self._shared, ros_type.replace("/msg/", "/") in _OWN_THREAD_TYPES
+        if own:
             dispatcher = _Dispatcher(self.participant, f"avsi-ros2-{topic}")
             with self._lock:
-                self._dispatchers.append(dispatcher)
+                self._dispatchers.add(dispatcher)
         readers = []
         for reliable, latched in kinds:
             reader = DataReader(self.participant, dds_topic, self._qos(reliable, latched, depth))
             condition = ReadCondition(reader, SampleState.NotRead)
             dispatcher.attach(condition, reader, callback, depth)
             readers.append((condition, reader))
-        return _Subscription(topic, dispatcher, readers)
+        return _Subscription(topic, dispatcher, readers, own_dispatcher=own)
 
     def stamp(self, t: float | None = None) -> Any:
         return time_msg(time.time() if t is None else t)
@@ -294,7 +303,7 @@ class Ros2Bus(Bus):
     def close(self) -> None:
         """Stop dispatching (the participant and its entities go with the process)."""
         self._closed.set()
-        for dispatcher in self._dispatchers:
+        for dispatcher in list(self._dispatchers):
             dispatcher.close()
 
     # ---- DDS ----------------------------------------------------------------
