@@ -65,6 +65,38 @@ def _label_table(model: mujoco.MjModel) -> np.ndarray:
     return labels
 
 
+def render_assets(model: mujoco.MjModel) -> bytes:
+    """What a renderer's ``MjrContext`` uploads from ``model`` (the visual settings, textures,
+    meshes, height fields, skins, materials): two models equal here render alike through one context."""
+    parts = [repr(getattr(model.vis, group)).encode() for group in ("global_", "quality", "headlight", "map", "scale", "rgba")]
+    for name in ("tex_type", "tex_height", "tex_width", "tex_nchannel", "tex_adr", "tex_data", "mesh_vert", "mesh_face",
+                 "mesh_normal", "mesh_texcoord", "hfield_size", "hfield_data", "skin_vert", "skin_face", "mat_rgba",
+                 "mat_texid", "mat_texrepeat", "mat_emission", "mat_specular", "mat_shininess", "mat_reflectance"):  # fmt: skip
+        parts.append(np.ascontiguousarray(getattr(model, name)).tobytes())
+    return b"".join(parts)
+
+
+def rebind(renderer: mujoco.Renderer, model: mujoco.MjModel) -> bool:
+    """Point ``renderer`` at ``model`` keeping its GL and render contexts, where that renders
+    exactly as a new renderer would (``model`` uploads the same assets as the one it was made for);
+    False where it does not, and a new renderer is needed.
+
+    An episode compiles its own model (the rim's rest shape is random), and a new
+    ``mujoco.Renderer`` costs about 0.2 s, nearly all of it the ``MjrContext``'s upload of the
+    same textures and buffers again. ``mujoco.Renderer`` cannot change model, so this sets the
+    two attributes ``update_scene`` reads (mujoco 4.1, pinned; ``tests/test_render_reuse.py``
+    checks the frames bit for bit against a new renderer's)."""
+    made_for = getattr(renderer, "_model", None)
+    if made_for is None or not hasattr(renderer, "_scene"):
+        raise RuntimeError("this mujoco.Renderer has no _model/_scene: mujoco's renderer changed, see avsi_gym.camera.rebind")
+    if made_for is model:
+        return True
+    if render_assets(made_for) != render_assets(model):
+        return False
+    renderer._model, renderer._scene = model, mujoco.MjvScene(model, maxgeom=renderer._scene.maxgeom)
+    return True
+
+
 def depth_and_segmentation(renderer: mujoco.Renderer) -> tuple[np.ndarray, np.ndarray]:
     """Depth (float32, metres along the optical axis) and segmentation ((H, W, 2): object id,
     object type) passes of the scene last given to ``renderer.update_scene``."""

@@ -18,7 +18,7 @@ import numpy as np
 from gymnasium import spaces
 
 from avsi_gym import stages
-from avsi_gym.camera import CameraFrames, render_frames, rgb_sensor_noise
+from avsi_gym.camera import CameraFrames, rebind, render_frames, rgb_sensor_noise
 from avsi_gym.envs.observation import build_observation, observation_bounds
 from avsi_gym.motion import (
     ARM_ACTION_DIM,
@@ -652,11 +652,13 @@ class AVSIEnv(gym.Env):
         return render_frames(self._get_renderer(), self.sim.model, self.sim.data, CAMERA)
 
     def _get_renderer(self, camera: str = CAMERA, height: int | None = None, width: int | None = None) -> mujoco.Renderer:
-        """One renderer per camera, remade when the episode's model changes."""
-        # Each episode compiles its own model (the rim's rest shape is random),
-        # so the renderers follow the model they were made for.
+        """One renderer per camera, following the episode's model."""
+        # Each episode compiles its own model (the rim's rest shape is random). A renderer made for
+        # the last one is pointed at the new one where that renders the same (avsi_gym.camera.rebind:
+        # the same textures and settings; 0.2 s a renderer saved), else remade.
         if self._renderer_model is not self.sim.model:
-            self.close()
+            if not all(rebind(r, self.sim.model) for r in self._renderers.values()):
+                self.close()
             self._renderer_model = self.sim.model
         if camera not in self._renderers:
             cam = self.scene.camera
