@@ -48,8 +48,9 @@ waits for the robot), so a slow start of the client does not eat its time
 limit. Arms start DISABLED and unhomed (:class:`~avsi_gym.dvrk.fake_psm.PsmModel`'s
 state machine); motion is ignored until enabled and homed, as the dVRK does.
 Measured poses are the env's *measured* tips (``sim.tip_pose``: the arm's
-hand-eye calibration error included), published at ``publish_hz`` by their own
-thread, so a long env step (the env's retract-and-settle) does not starve them.
+hand-eye calibration error included), published after every control step (so on the
+simulated clock no state is older than a step) and at ``publish_hz`` by their own thread, so a
+long env step (the env's retract-and-settle) does not starve them either.
 
 Time: the simulation falls behind real time on a loaded machine (a rendered
 camera frame costs a few hundred ms of the loop). So simulated time, one
@@ -359,13 +360,13 @@ class SimDvrk:
         publisher = threading.Thread(target=self._publish_loop, args=(servers,), daemon=True)
         publisher.start()
         try:
-            self._control_loop(camera_pubs, verdict_pub, on_verdict, on_episode)
+            self._control_loop(servers, camera_pubs, verdict_pub, on_verdict, on_episode)
         finally:
             reset_sub.close()
             self._stop.set()  # a dead simulation must not keep publishing its last state as fresh
             publisher.join(timeout=1.0)
 
-    def _control_loop(self, camera_pubs, verdict_pub, on_verdict, on_episode) -> None:
+    def _control_loop(self, servers, camera_pubs, verdict_pub, on_verdict, on_episode) -> None:
         from avsi_gym.dvrk.camera import encode_camera_info, encode_image
 
         bus = self.bus
@@ -393,6 +394,10 @@ class SimDvrk:
                 if on_episode is not None:
                     on_episode(answer)
             self.tick(dt)
+            # Every simulated step's state goes out before the clock says it happened: on the
+            # simulated clock no measured state is older than a step, however the publishing
+            # thread (50 Hz of wall time, for the stretches the clock stands still) is scheduled.
+            self._publish_states(servers)
             self._advance_clock(dt)
             if self.verdict is not None and not verdict_sent:
                 verdict_pub.publish(self._String(data=json.dumps(self.verdict)))
@@ -435,14 +440,18 @@ class SimDvrk:
     def _publish_loop(self, servers: dict[str, Any]) -> None:
         period = 1.0 / self.publish_hz
         while not self.bus.is_shutdown() and not self._stop.is_set():
-            with self.lock:
-                snapshot = dict(self._snapshot)
-                ops = {n: (s.model.state, s.model.homed, s.model.busy) for n, s in self.arms.items()}
-                stamp = self.bus.stamp(self.sim_time)  # the robot's stamps are on its (simulated) clock
-            for n in ARMS:
-                T_meas, T_set, jaw, force = snapshot[n]
-                servers[n].publish(T_meas, T_set, jaw, *ops[n], stamp=stamp, force_base=force)
+            self._publish_states(servers)
             time.sleep(period)
+
+    def _publish_states(self, servers: dict[str, Any]) -> None:
+        """Both arms' state topics, now, stamped on the simulated clock."""
+        with self.lock:
+            snapshot = dict(self._snapshot)
+            ops = {n: (s.model.state, s.model.homed, s.model.busy) for n, s in self.arms.items()}
+            stamp = self.bus.stamp(self.sim_time)  # the robot's stamps are on its (simulated) clock
+        for n in ARMS:
+            T_meas, T_set, jaw, force = snapshot[n]
+            servers[n].publish(T_meas, T_set, jaw, *ops[n], stamp=stamp, force_base=force)
 
 
 def _unit_clip(a: np.ndarray) -> np.ndarray:
