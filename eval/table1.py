@@ -34,6 +34,7 @@ from typing import Any
 from tqdm import tqdm
 
 from avsi_gym.cli import positive_int
+from avsi_gym.distributed import RayUnavailable, add_backend_arguments, check_backend_arguments, ray_session, run_tasks
 from eval.journal import (
     Journal,
     JournalError,
@@ -547,6 +548,17 @@ def _noted(exc: BaseException, cell: Cell, seed: int) -> BaseException:
     return exc
 
 
+def _iter_ray(
+    ray: Any, tasks: Sequence[tuple[Cell, int, int]], workers: int | None, policy: str, perception: str, trial_fn: TrialFn
+) -> Iterator[tuple[int, TrialResult]]:
+    """Yield (task index, TrialResult) as the trials, each a Ray task, finish (at most ``workers`` at once)."""
+    arguments = [(cell, seed, policy, perception) for cell, _, seed in tasks]
+    stream = run_tasks(ray, trial_fn, arguments, in_flight=workers,
+                       on_error=lambda k, exc: _noted(exc, tasks[k][0], tasks[k][2]))  # fmt: skip
+    with closing(stream):
+        yield from stream
+
+
 def _iter_results(
     tasks: Sequence[tuple[Cell, int, int]], workers: int, policy: str, perception: str, trial_fn: TrialFn
 ) -> Iterator[tuple[int, TrialResult]]:
@@ -592,6 +604,7 @@ def run_table1(
     *,
     trial_fn: TrialFn = _run_one,
     journal: Journal | None = None,
+    ray: Any = None,
 ) -> list[dict[str, Any]]:
     """Run ``trials`` episodes of every cell and return one summary row per cell.
 
@@ -599,7 +612,9 @@ def run_table1(
     output does not depend on which worker finished first. ``trial_fn`` exists for
     tests (it must be picklable when ``workers > 1``). With a ``journal``, the trials
     it holds are taken from it and not run, and each trial that finishes is journaled
-    before it counts.
+    before it counts. With ``ray`` (a connected ``ray`` module, see
+    :func:`avsi_gym.distributed.ray_session`) the trials are Ray tasks, at most
+    ``workers`` at once (None: as many as the cluster takes).
     A KeyboardInterrupt cancels pending trials, stops the workers and propagates.
     """
     tasks = build_tasks(cells, trials, seed)
@@ -608,7 +623,10 @@ def run_table1(
     todo = [k for k, res in enumerate(results) if res is None]
     ok = sum(1 for res in results if res is not None and res.is_success)
     # closing(): stop the pool as soon as we leave, not when the traceback is freed.
-    stream = _iter_results([tasks[k] for k in todo], max(1, min(workers, len(todo))), policy, perception, trial_fn)
+    if ray is not None:
+        stream = _iter_ray(ray, [tasks[k] for k in todo], workers, policy, perception, trial_fn)
+    else:
+        stream = _iter_results([tasks[k] for k in todo], max(1, min(workers, len(todo))), policy, perception, trial_fn)
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc=f"table1 {policy}", unit="trial", disable=not progress)
     with closing(stream), bar:
         for j, res in stream:
@@ -674,8 +692,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--trials", type=positive_int, default=20, help="trials per cell (default: 20, as the paper)")
     parser.add_argument("--seed", type=int, default=0, help="base seed (default: 0)")
-    parser.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1,
-                        help="worker processes; 1 runs inline (default: cpu count)")  # fmt: skip
+    parser.add_argument("--workers", type=positive_int, default=None,
+                        help="trials at once: worker processes, 1 runs inline (default: cpu count); with "
+                             "--backend ray, Ray tasks at once (default: as many as the cluster's CPUs take)")  # fmt: skip
+    add_backend_arguments(parser, "trial")
     parser.add_argument("--cells", type=cells_arg, default=list(TABLE1_CELLS),
                         help="comma-separated cell keys or prefixes, e.g. dilation_screw or "
                              "dilation_screw/30deg/14mm (default: all)")  # fmt: skip
@@ -716,6 +736,8 @@ def run_config(args: argparse.Namespace, argv: Sequence[str]) -> dict[str, Any]:
         "trials": args.trials,
         "seed": args.seed,
         "workers": args.workers,
+        "backend": args.backend,
+        "address": args.address,
         "cells": [c.key for c in args.cells],
         "policy": args.policy,
         "perception": args.perception,
@@ -805,14 +827,15 @@ def _check_policies(args: argparse.Namespace) -> str | None:
     return None
 
 
-def _run_policies(args: argparse.Namespace, reused: list[dict[str, Any]], journal: Journal) -> list[dict[str, Any]]:
+def _run_policies(args: argparse.Namespace, reused: list[dict[str, Any]], journal: Journal,
+                  ray: Any = None) -> list[dict[str, Any]]:  # fmt: skip
     """Every policy's rows in ``args.cells`` order: taken from ``reused``, else run (resumed from ``journal``)."""
     done = {(r.get("policy", "scripted"), row_key(r)) for r in reused}
     rows = []
     for policy in args.policy:
         todo = [c for c in args.cells if (policy, c.key) not in done]
         ran = run_table1(todo, args.trials, args.seed, args.workers, policy, args.perception,
-                         progress=not args.no_progress, journal=journal,
+                         progress=not args.no_progress, journal=journal, ray=ray,
                          trial_fn=functools.partial(_run_one, preset=args.preset)) if todo else []  # fmt: skip
         mine = {row_key(r): r for r in [*ran, *reversed(reused)] if r.get("policy", "scripted") == policy}
         rows += [mine[c.key] for c in args.cells]
@@ -829,7 +852,8 @@ def _resume_note(journal: Journal, args: argparse.Namespace, reused: list[dict[s
     return f"resuming {journal.path}: {kept} of {total} trials already finished, {total - kept} to run"
 
 
-def _run_journaled(args: argparse.Namespace, argv: Sequence[str], reused: list[dict[str, Any]], config: dict[str, Any]) -> int:
+def _run_journaled(args: argparse.Namespace, argv: Sequence[str], reused: list[dict[str, Any]], config: dict[str, Any],
+                   ray: Any = None) -> int:  # fmt: skip
     """Open (or resume) the journal, run what it lacks, publish; the caller holds --out's lock."""
     identity = run_identity(args.policy, args.cells, args.seed, args.trials, args.perception, args.preset)
     try:
@@ -845,7 +869,7 @@ def _run_journaled(args: argparse.Namespace, argv: Sequence[str], reused: list[d
         for note in [*journal.notes, _resume_note(journal, args, reused)]:
             if note:
                 print(note, file=sys.stderr)
-        rows = _run_policies(args, reused, journal)
+        rows = _run_policies(args, reused, journal, ray)
         config["journal"] = {"path": journal.path.name, "trials_journaled": len(journal.entries)}
         publish(rows, config, args.out)
     except KeyboardInterrupt:
@@ -868,8 +892,12 @@ def _run_journaled(args: argparse.Namespace, argv: Sequence[str], reused: list[d
 def main(argv: Sequence[str] | None = None) -> int:
     """``avsi-eval table1``: run (resuming from --out's journal), write outputs, print the Markdown table."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    check_backend_arguments(parser, args)
     args.policy = list(dict.fromkeys(args.policy or ["scripted"]))
+    if args.backend == "local" and args.workers is None:
+        args.workers = os.cpu_count() or 1
     config = run_config(args, argv)
     try:
         reused = [row for path in args.reuse for row in reusable_rows(path, args)]
@@ -884,8 +912,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     with _sigterm_raises():
         try:
             with locked_out(args.out, "avsi-eval table1"):
-                return _run_journaled(args, argv, reused, config)
-        except OutError as exc:
+                if args.backend == "local":
+                    return _run_journaled(args, argv, reused, config)
+                with ray_session(args.address, num_cpus=args.workers) as ray:
+                    return _run_journaled(args, argv, reused, config, ray)
+        except (OutError, RayUnavailable) as exc:
             _error(str(exc))
             return 2
         except Terminated:  # before the journal was open: nothing ran

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Create .venv and install avsi-gym into it, editable, with the test, video and ros2 extras
-# (video: moviepy, for gymnasium.wrappers.RecordVideo and its test; ros2: Cyclone DDS, for avsi-dvrk --ros 2).
+# Create .venv and install avsi-gym into it, editable, with the test, video, ros2 and ray extras
+# (video: moviepy, for gymnasium.wrappers.RecordVideo and its test; ros2: Cyclone DDS, for avsi-dvrk --ros 2;
+# ray: Ray, for the --backend ray commands and their tests on a local two-node cluster).
 # Idempotent: reruns reuse the venv and skip pip when pyproject.toml and
 # constraints.txt are unchanged since the last successful install (FORCE=1 reinstalls).
 # Then links ROS 1 from Debian into it (scripts/install_ros.sh; itself idempotent).
@@ -25,7 +26,7 @@ else
     SITE="$("$VENV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
     rm -f "$SITE/avsi-ros1-debian.pth"
     "$VENV/bin/python" -m pip install --upgrade pip
-    "$VENV/bin/python" -m pip install -c constraints.txt -e '.[test,video,ros2]'
+    "$VENV/bin/python" -m pip install -c constraints.txt -e '.[test,video,ros2,ray]'
     echo "$want" > "$STAMP"
 fi
 

@@ -15,6 +15,7 @@ from avsi_gym.cli import dispatch
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "segmentation": ("train.segmentation", "train the rim segmentation U-Net on LUV-labelled renders"),
     "residual": ("train.residual", "residual RL (SAC/TD3/PPO) on top of the scripted controller"),
+    "sweep": ("train.sweep", "several seeds and recipes of 'residual', here or on a Ray cluster, summarised together"),
 }
 
 

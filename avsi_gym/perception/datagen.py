@@ -21,7 +21,7 @@ import json
 import os
 import shutil
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -404,6 +404,56 @@ class DataKind:
 RIM = DataKind("rim", RIM_LAYOUT, _scene_originals, _rim_view)
 
 
+def scene_indices(scene: int, n_samples: int) -> list[int]:
+    """The sample indices of ``scene`` in a split of ``n_samples``."""
+    return list(range(scene * VIEWS_PER_SCENE, min((scene + 1) * VIEWS_PER_SCENE, n_samples)))
+
+
+def scene_problems(root: Path, split: str, scene: int, n_samples: int, seed: int, kind: DataKind = RIM) -> dict[int, str]:
+    """The samples of one scene that are missing or broken, each with what is wrong (dead
+    writers' temporary folders are removed first)."""
+    indices = scene_indices(scene, n_samples)
+    remove_debris(root / split, indices)
+    size = CameraSpec().roi_px
+    problems = {i: sample_problem(root / split / f"{i:06d}", size, {"split": split, "index": i, "seed": seed}, kind.layout)
+                for i in indices}  # fmt: skip
+    return {i: p for i, p in problems.items() if p}
+
+
+def render_scene(split: str, scene: int, n_samples: int, seed: int, kind: DataKind, indices: Sequence[int]) -> Iterator[tuple[int, dict, dict]]:
+    """Render the views ``indices`` of one scene: ``(index, files, meta)`` each, nothing written.
+
+    The whole scene is drawn from its seed and every view from its own, so a view is the same
+    whichever others are rendered with it (resuming renders exactly what was missing).
+    """
+    scene_seq, *view_seqs = sample_seed(seed, split, scene).spawn(1 + VIEWS_PER_SCENE)
+    env = _make_scene_env(np.random.default_rng(scene_seq))
+    cam = CameraSpec()
+    renderer = mujoco.Renderer(env.unwrapped.sim.model, cam.roi_px, cam.roi_px)
+    try:
+        base = kind.originals(env.unwrapped.sim.model, env.unwrapped.sim.data)
+        for i in scene_indices(scene, n_samples):
+            view_rng = np.random.default_rng(view_seqs[i % VIEWS_PER_SCENE])  # every view's, drawn or not
+            if i not in indices:
+                continue
+            files, meta = kind.render_view(env, renderer, base, view_rng)
+            yield i, files, {**meta, "split": split, "index": i, "scene": scene, "seed": seed}
+    finally:
+        renderer.close()
+        env.close()
+
+
+def write_samples(root: Path, split: str, samples: Iterable[tuple[int, dict, dict]], problems: dict[int, str]) -> int:
+    """Write rendered samples in place of the missing or broken ones; returns how many were written."""
+    written = 0
+    for i, files, meta in samples:
+        folder = root / split / f"{i:06d}"
+        if problems[i] != "missing":
+            _discard(folder, problems[i])
+        written += write_files(folder, files, meta)
+    return written
+
+
 def generate_scene(root: Path, split: str, scene: int, n_samples: int, seed: int, kind: DataKind = RIM) -> int:
     """Write the missing or broken samples of one scene; returns how many were written.
 
@@ -411,32 +461,10 @@ def generate_scene(root: Path, split: str, scene: int, n_samples: int, seed: int
     the samples an interrupted run would have written. Safe beside another
     generator on the same folder: both write the same bytes, the first rename wins.
     """
-    indices = [i for i in range(scene * VIEWS_PER_SCENE, min((scene + 1) * VIEWS_PER_SCENE, n_samples))]
-    folders = {i: root / split / f"{i:06d}" for i in indices}
-    remove_debris(root / split, indices)
-    size = CameraSpec().roi_px
-    problems = {i: sample_problem(f, size, {"split": split, "index": i, "seed": seed}, kind.layout) for i, f in folders.items()}
-    if not any(problems.values()):
+    problems = scene_problems(root, split, scene, n_samples, seed, kind)
+    if not problems:
         return 0
-    scene_seq, *view_seqs = sample_seed(seed, split, scene).spawn(1 + VIEWS_PER_SCENE)
-    env = _make_scene_env(np.random.default_rng(scene_seq))
-    cam = CameraSpec()
-    renderer = mujoco.Renderer(env.unwrapped.sim.model, cam.roi_px, cam.roi_px)
-    written = 0
-    try:
-        base = kind.originals(env.unwrapped.sim.model, env.unwrapped.sim.data)
-        for i in indices:
-            view_rng = np.random.default_rng(view_seqs[i % VIEWS_PER_SCENE])
-            if not problems[i]:
-                continue
-            if problems[i] != "missing":
-                _discard(folders[i], problems[i])
-            files, meta = kind.render_view(env, renderer, base, view_rng)
-            written += write_files(folders[i], files, {**meta, "split": split, "index": i, "scene": scene, "seed": seed})
-    finally:
-        renderer.close()
-        env.close()
-    return written
+    return write_samples(root, split, render_scene(split, scene, n_samples, seed, kind, sorted(problems)), problems)
 
 
 def write_dataset_json(root: Path, n_train: int, n_val: int, seed: int, kind: DataKind = RIM) -> None:
