@@ -25,23 +25,12 @@ import pytest
 from avsi_gym.safe_load import verify_signature
 from eval import table1
 from ray_harness import VENV_BIN, LoopbackRayCluster
+from test_train_cli import tiny_yaml
 from train import data as avsi_data
 
 CELL = "dilation_only/0deg/8mm"
 TRIALS = 6
 TABLE = ["--trials", str(TRIALS), "--cells", CELL, "--perception", "oracle", "--no-progress"]
-TINY_RECIPE = """AVSI/DilationResidual-v0:
-  n_timesteps: 200
-  policy: MlpPolicy
-  env_kwargs: {perception: oracle, randomize: true, noise: true}
-  buffer_size: 2000
-  batch_size: 32
-  learning_starts: 100
-  gradient_steps: 1
-  policy_kwargs: "dict(net_arch=[32, 32])"
-avsi-train:
-  AVSI/DilationResidual-v0: {critic_warmup_steps: 5, eval_freq: 100, eval_episodes: 1, checkpoint_freq: 100000}
-"""
 
 
 @pytest.fixture(scope="module")
@@ -119,8 +108,7 @@ def test_data_generation_on_ray_writes_the_local_backends_bytes(cluster, tmp_pat
 
 
 def test_a_tiny_sweep_on_ray_trains_every_seed_and_summarises_them(cluster, tmp_path):
-    recipe = tmp_path / "tiny.yml"
-    recipe.write_text(TINY_RECIPE)
+    recipe = tiny_yaml(tmp_path / "tiny.yml", learning_starts=100, checkpoint_freq=100_000)
     out = tmp_path / "sweep"
     args = ["sweep", "--out", str(out), "--seeds", "1", "2", "--hyperparams", str(recipe), "--backend", "ray",
             "--address", cluster.address, "--env", "AVSI/DilationResidual-v0", "--n-envs", "1"]  # fmt: skip

@@ -10,21 +10,10 @@ import json
 import math
 
 import pytest
+from test_train_cli import tiny_yaml
 
 from train import sweep
 
-TINY_RECIPE = """AVSI/DilationResidual-v0:
-  n_timesteps: 200
-  policy: MlpPolicy
-  env_kwargs: {perception: oracle, randomize: true, noise: true}
-  buffer_size: 2000
-  batch_size: 32
-  learning_starts: 100
-  gradient_steps: 1
-  policy_kwargs: "dict(net_arch=[32, 32])"
-avsi-train:
-  AVSI/DilationResidual-v0: {critic_warmup_steps: 5, eval_freq: 100, eval_episodes: 1, checkpoint_freq: 100000}
-"""
 
 
 def run_sweep(*args: str) -> tuple[int, str]:
@@ -35,8 +24,7 @@ def run_sweep(*args: str) -> tuple[int, str]:
 
 
 def test_a_local_sweep_trains_summarises_and_resumes_a_longer_budget(tmp_path):
-    recipe = tmp_path / "tiny.yml"
-    recipe.write_text(TINY_RECIPE)
+    recipe = tiny_yaml(tmp_path / "tiny.yml", learning_starts=100, checkpoint_freq=100_000)
     args = ["--out", str(tmp_path / "sweep"), "--seeds", "3", "--hyperparams", str(recipe),
             "--env", "AVSI/DilationResidual-v0", "--n-envs", "1"]  # fmt: skip
     rc, text = run_sweep(*args)

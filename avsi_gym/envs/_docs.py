@@ -40,12 +40,12 @@ INFO_TABLE = """
 |----------------|---------|
 | `is_success`   | the paper's success (set when the episode ends) |
 | `failure_mode` | `"D"` dilation failure, `"S"` shunt insertion failure, `None` |
-| `trial_time_s` | simulated seconds since the end of the reset settle |
+| `trial_time_s` | simulated seconds since the end of the reset settle (to the verdict: see `early_verdict`) |
 | `stage`        | `"dilation"`, `"insertion"` or `"release"` |
 | `peak_strain`  | largest engineering strain of any vessel wall edge so far |
 | `sim_unstable` | the physics diverged; the episode was truncated |
 | `perception`   | how the rim was estimated: mode, rim found, rim points, RANSAC inliers, reason when not found |
-| `rim_grasped`, `shunt_held`, `dilation_pull_m`, `contacts`, `events`, `outcome` | diagnostics |
+| `rim_grasped`, `shunt_held`, `dilation_pull_m`, `contacts`, `events`, `outcome` | diagnostics; a judged `outcome` also says how its retract and settle ended (`verdict_rule`: `"full settle"`, `"at rest"`, `"out of reach"` or `"dilation failure"`) and after how long (`retract_s`) |
 """
 
 CONSTRUCTOR_TABLE = """
@@ -65,6 +65,7 @@ CONSTRUCTOR_TABLE = """
 | `tool_tracker_error_mm` | 0.0   | >= 0, with `noise` (needs it when > 0): per-axis standard deviation of the error added to each `measure_tool_offset()` and `measure_jaw_offset()` (a real tool tracker's; 0: the simulator's own, within about 0.02 mm); its `expected` shrinks the measurement by what that error implies (with `tool_tracking="renderer"` only) |
 | `shunt_grasp`      | `"exact"`  | where the shunt sits in PSM2's jaw: `"exact"` where the controller expects it (the paper's Table I); `"handoff"` as a hand-off leaves it, drawn per episode (`avsi_gym.scene.shunt_grasp`: slid along its axis, off-centre across the jaw, tilted) |
 | `tool_tracking`    | `"renderer"` | how `measure_tool_offset()`, `measure_jaw_offset()` and `measure_shunt_grasp()` measure: `"renderer"` the simulator's render-and-compare on its own segmentation and the true placement (privileged); `"network"` the camera tool tracker (the tool network, the camera's depth with clear PVC's failures, render-and-compare; not privileged: `avsi_gym.envs.tool_tracking`), once per episode. The scripted controller built for such an env corrects its insertion by the tracked placement |
+| `early_verdict`    | True       | end the final retract and settle once its verdict is decided (`avsi_gym.envs.base.VerdictWatch`): a failure D at the release, a shunt out of the vessel's reach for good, or the shunt and vessel at rest with the success test clear. `is_success` and `failure_mode` are the full settle's (trial for trial in every one checked: all 1,000 of a Table I run, 280 traced; `docs/simulation.md`); `trial_time_s` and the outcome's enclosure figures are those at the earlier verdict. False: always the full lift, home and 0.5 s settle. `Dilation-v0` judges without a retract and refuses False |
 """
 
 ARGUMENT_CHECKS = """
@@ -94,3 +95,10 @@ TIME_LIMIT_HISTORY = """* v0, later: registered with `max_episode_steps` (`avsi_
       not: envs built from the class, `Insertion-v0` (whose reset's dilation runs on its clock, so
       it truncates sooner) and another `time_limit_s` or `control_dt` (`env.unwrapped.time_limit_steps`;
       for a longer limit pass `max_episode_steps=` that to `gym.make` too: reset warns when it may be missing)."""
+
+EARLY_VERDICT_HISTORY = """* v0, later: `early_verdict` (True by default) ends the final retract and settle once its
+      verdict is decided. Outcomes are unchanged: the same `is_success` and `failure_mode` as the
+      full settle in every trial checked (all 1,000 of a Table I run, 280 traced: `docs/simulation.md`); `trial_time_s`
+      is shorter by the settle it skips (2.6 s in the median), and its `enclosed_fraction` and the
+      outcome's other enclosure figures are read at the verdict. `early_verdict=False` is the
+      full settle, as before, bit for bit."""

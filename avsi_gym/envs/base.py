@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import functools
 import math
+from collections import deque
 from dataclasses import asdict, replace
 from typing import Any
 
@@ -29,7 +30,7 @@ from avsi_gym.motion import (
     dilation_phases,
     jaw_to_action,
 )
-from avsi_gym.outcome import shunt_enclosure
+from avsi_gym.outcome import INSIDE_THRESHOLD, shunt_enclosure, shunt_rim_points
 from avsi_gym.perception.frames import RGBDFrame
 from avsi_gym.perception.oracle import OraclePerception, RimEstimate, observe_points
 from avsi_gym.perception.render import ROI_CAMERA, capture, depth_edges, painted_rim, structured_light_depth
@@ -60,7 +61,7 @@ from avsi_gym.scene.spec import (
     SceneSpec,
 )
 from avsi_gym.scene.vessel import RimIrregularity
-from avsi_gym.sim import AVSISim, SimUnstable
+from avsi_gym.sim import JAW_CLOSED_THRESHOLD, AVSISim, SimUnstable
 from avsi_gym.validation import check_action, check_bool, check_choice, check_int, check_real, check_seed
 
 ARMS = ("psm1", "psm2")
@@ -87,6 +88,28 @@ SETTLE_S = 0.3
 FINAL_SETTLE_S = 0.5
 """Simulated seconds the scene settles after both arms retract, before the verdict."""
 RETRACT_LIFT = 15.0 * MM
+EARLY_VERDICT_WINDOW_S = 0.2
+"""With ``early_verdict``: how long, simulated seconds, the shunt and the vessel must have stayed
+put (:data:`EARLY_VERDICT_REST_M`) before an *enclosed* shunt's verdict is taken without the rest of
+the retract and settle (:class:`VerdictWatch`). A shunt at rest inside the vessel that moves again
+falls further in: one of 280 traced trials had a loose 8 mm shunt, wedged high in the vessel for
+0.25 s, drop 20 mm into the cup, enclosed throughout."""
+EARLY_VERDICT_OUTSIDE_WINDOW_S = 1.0
+"""As :data:`EARLY_VERDICT_WINDOW_S`, for a shunt *not* enclosed: one resting on or across the rim
+could still slip in, so its verdict waits for a second of rest."""
+EARLY_VERDICT_REST_M = 0.05 * MM
+"""At rest: over the window (:data:`EARLY_VERDICT_WINDOW_S`, :data:`EARLY_VERDICT_OUTSIDE_WINDOW_S`),
+no point of the shunt's leading rim (the points the success test judges) was further than this, m,
+from where it is now."""
+EARLY_VERDICT_VESSEL_REST_M = 1.0 * MM
+"""At rest: nor any vessel vertex further than this, m. Looser than the shunt's: in some trials the
+free rim keeps vibrating by up to 0.6 mm through the whole settle, around a shape that stays."""
+EARLY_VERDICT_WINDING_MARGIN = 0.4
+"""At rest, the success test must also be clear: every leading-rim point's winding number at least
+0.5 plus this (all well inside), or one at most 0.5 less this (one well outside)."""
+EARLY_VERDICT_REACH_MARGIN = 5.0 * MM
+"""Out of reach: the highest the shunt's leading rim could ever rise, by its energy now, stays
+this far, m, below the lowest point of the closed vessel (:meth:`AVSIEnv._shunt_out_of_reach`)."""
 CONTROL_DT_MAX = 0.2
 """Longest ``control_dt``, s (5 Hz): a coarser step would settle the scene after reset in one
 step or none (``SETTLE_S``) and ask an arm to move further in one step than the 5 mm its
@@ -122,6 +145,7 @@ class AVSIEnv(gym.Env):
         tool_tracker_error_mm: float = 0.0,
         shunt_grasp: str = "exact",
         tool_tracking: str = "renderer",
+        early_verdict: bool = True,
     ) -> None:
         # Every argument is checked before anything is built, so a bad one fails here with its
         # name and never turns into a default ("x or default" made 0 mean "the default").
@@ -138,6 +162,7 @@ class AVSIEnv(gym.Env):
             raise ValueError(f"tool_tracker_error_mm={tool_tracker_error_mm!r} adds a modelled error to the renderer's "
                              "measurement; with tool_tracking='network' the tracker's own error is the measurement's")  # fmt: skip
         self.control_dt, self.frame_skip = _check_control_dt(control_dt, self.base_scene.timestep)
+        self.early_verdict = _check_early_verdict(early_verdict, self.task)
         self.time_limit_s = _check_time_limit(time_limit_s, self.default_time_limit_s, self.control_dt)
         self._pipeline = None if perception == "oracle" else _rim_pipeline(perception)
         self.perception_info: dict[str, Any] = {}
@@ -201,6 +226,7 @@ class AVSIEnv(gym.Env):
         self.done = False
         self.outcome: dict[str, Any] = {}
         self.rim_held_at_release: bool | None = None
+        self.verdict_rule: str | None = None  # how the retract and settle ended (_retract_and_settle)
         self.sim_unstable = False
         self._jaw_goal = {name: self.sim.arms[name].jaw_set for name in ARMS}
         if self.task == "insertion" and self.dilate:
@@ -480,14 +506,23 @@ class AVSIEnv(gym.Env):
             return False
         # The shunt counts as held until PSM2's hold has faded: the retract must not drag it.
         if stages.trial_complete(self.stage, not sim.shunt_free, sim.psm1_holding, sim.jaw_angle("psm1")):
+            self._t_release = sim.time
             self._retract_and_settle()
             self._evaluate()
             return True
         return False
 
     def _retract_and_settle(self) -> None:
-        """Both grippers released: lift clear of the vessel, go home, let the scene settle."""
+        """Both grippers released: lift clear of the vessel, go home, let the scene settle.
+
+        With ``early_verdict`` it ends as soon as the verdict is what the full retract and settle
+        would give (:class:`VerdictWatch`); ``self.verdict_rule`` says which rule ended it."""
         sim = self.sim
+        watch = VerdictWatch(self) if self.early_verdict else None
+        self.verdict_rule = "full settle"
+        if watch is not None and (rule := watch.decided_at_release()):
+            self.verdict_rule = rule
+            return
         lift = {n: sim.tip_pose(n)[:3, 3] + np.array([0.0, 0.0, RETRACT_LIFT]) for n in ARMS}
         home = {n: np.asarray(sim.arms[n].spec.start_position) - sim.arms[n].calibration_offset for n in ARMS}
         phases = [
@@ -500,7 +535,49 @@ class AVSIEnv(gym.Env):
             for name in ARMS:
                 self._apply_arm_action(name, actions[name])
             sim.step(self.frame_skip)
-        self._settle(FINAL_SETTLE_S)
+            if watch is not None and (rule := watch.decided()):
+                self.verdict_rule = rule
+                return
+        for _ in range(int(round(FINAL_SETTLE_S / self.control_dt))):  # self._settle(FINAL_SETTLE_S), watched
+            sim.step(self.frame_skip)
+            if watch is not None and (rule := watch.decided()):
+                self.verdict_rule = rule
+                return
+
+    def _shunt_rim_points(self) -> np.ndarray:
+        """The points of the shunt's leading rim that the success test judges (world, m)."""
+        shunt = self.scene.shunt
+        return shunt_rim_points(self.sim.shunt_pose(), 0.5 * shunt.outer_diameter, shunt.length - shunt.grip_offset)
+
+    def _closed_vessel_vertices(self) -> np.ndarray:
+        """The rings of the surface the success test closes: a floor ring, then the vessel's vertices.
+
+        The lumen continues below the flex into the rigid mount cup: the surface is closed just
+        under the cup's floor (a shunt resting on the floor is inside), one ring below the clamped ring."""
+        vessel = self.scene.vessel
+        vertices = self.sim.vertex_positions()
+        axis = vessel_frame(self.scene)[0][:, 2]
+        floor_ring = vertices[: vessel.n_around] - (vessel.lumen_depth + 2.0 * MM - vessel.free_length) * axis
+        return np.concatenate([floor_ring, vertices])
+
+    def _shunt_out_of_reach(self) -> bool:
+        """Whether the free shunt can never again be enclosed: with all its kinetic energy turned
+        into height, its leading rim would still stay :data:`EARLY_VERDICT_REACH_MARGIN` below
+        the closed vessel's lowest point (every enclosed point lies above that). Nothing it can
+        touch down there gives it energy: the arms touch nothing, the table and the mount cup are
+        rigid, and the vessel is out of its reach."""
+        sim = self.sim
+        m, d, b = sim.model, sim.data, sim.shunt_body
+        velocity = np.zeros(6)  # (angular, linear) at the centre of mass, world frame
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, b, velocity, 0)
+        mass = float(m.body_mass[b])
+        omega = d.ximat[b].reshape(3, 3).T @ velocity[:3]  # in the principal frame of body_inertia
+        kinetic = 0.5 * mass * float(velocity[3:] @ velocity[3:]) + 0.5 * float(m.body_inertia[b] @ omega**2)
+        g = -float(m.opt.gravity[2])
+        com = d.xipos[b]
+        reach = float(np.linalg.norm(self._shunt_rim_points() - com, axis=1).max())
+        highest = float(com[2]) + kinetic / (mass * g) + reach
+        return highest + EARLY_VERDICT_REACH_MARGIN < float(self._closed_vessel_vertices()[:, 2].min())
 
     def shunt_enclosure(self):
         """The paper's success geometry now: is the shunt's leading end inside the vessel?
@@ -510,14 +587,8 @@ class AVSIEnv(gym.Env):
         """
         sim, shunt = self.sim, self.scene.shunt
         vessel = self.scene.vessel
-        # The lumen continues below the flex into the rigid mount cup: close the
-        # surface just under the cup's floor (a shunt resting on the floor is
-        # inside), one ring below the clamped ring.
-        vertices = sim.vertex_positions()
-        axis = vessel_frame(self.scene)[0][:, 2]
-        floor_ring = vertices[: vessel.n_around] - (vessel.lumen_depth + 2.0 * MM - vessel.free_length) * axis
         return shunt_enclosure(
-            np.concatenate([floor_ring, vertices]),
+            self._closed_vessel_vertices(),
             sim.mesh.n_rings + 1,
             vessel.n_around,
             sim.shunt_pose(),
@@ -536,6 +607,8 @@ class AVSIEnv(gym.Env):
             "max_height_above_rim": result.max_height_above_rim,
             "outside_azimuth_deg": self._outside_azimuth_deg(result.outside_direction),
             "shunt_off_axis_m": self._shunt_off_axis(),
+            "verdict_rule": self.verdict_rule,
+            "retract_s": float(self.sim.time - self._t_release),
         }
 
     def _shunt_off_axis(self) -> float:
@@ -683,6 +756,83 @@ class AVSIEnv(gym.Env):
         self.__dict__.update(state)
         if self.perception_mode != "oracle":
             self._pipeline = _rim_pipeline(self.perception_mode)
+
+
+class VerdictWatch:
+    """Along the final retract and settle (``early_verdict``): is the verdict already what the
+    full retract and settle would give?
+
+    Why it can be: from the trial's end on, neither arm is coupled to the vessel or the shunt.
+    Both grasps are off (PSM1's jaw open, PSM2's hold faded: ``stages.trial_complete``), the
+    arms' geoms collide with nothing (``avsi_gym.scene.builder``: visual only) and PSM2 never
+    grasps again; the retract holds PSM1's jaw at its measured angle, open. So the shunt, the
+    vessel, the table and the mount cup go on alone for the retract's time plus
+    ``FINAL_SETTLE_S``, and the verdict is the success test on where they end, with the
+    grasp events (which decide D) fixed. Three rules take it earlier:
+
+    - ``"dilation failure"`` (at the release, before any retract): the failure mode is D whatever
+      the enclosure (``_failure_mode`` gives D for both answers: the rim not found, not dilated
+      or not held at the release), and no event can change it without PSM1 closing its jaw.
+    - ``"out of reach"``: the shunt can never be enclosed again, by its energy
+      (:meth:`AVSIEnv._shunt_out_of_reach`): a thrown shunt on the table. The verdict is S.
+    - ``"at rest"``: PSM1's jaw is open, the success test is clear by
+      :data:`EARLY_VERDICT_WINDING_MARGIN`, and for :data:`EARLY_VERDICT_WINDOW_S` (enclosed) or
+      :data:`EARLY_VERDICT_OUTSIDE_WINDOW_S` (not enclosed) no point of the shunt's leading rim has
+      been further than :data:`EARLY_VERDICT_REST_M` from where it is (nor any vessel vertex than
+      :data:`EARLY_VERDICT_VESSEL_REST_M`). A scene at rest that nothing touches stays at rest; if
+      friction lets go, gravity moves the shunt down, into the vessel, hence the longer wait for a
+      shunt outside.
+
+    The first is exact; the second is exact but for numerical energy the contacts could add
+    (a 5 mm margin of height); the third is the physics' rest, checked trial for trial against
+    the full settle (``docs/simulation.md``, "The verdict's early decision").
+    """
+
+    def __init__(self, env: AVSIEnv) -> None:
+        self.env = env
+        # Control steps of rest each verdict needs: (enclosed, not enclosed).
+        self.windows = tuple(max(1, int(round(seconds / env.control_dt)))
+                             for seconds in (EARLY_VERDICT_WINDOW_S, EARLY_VERDICT_OUTSIDE_WINDOW_S))  # fmt: skip
+        self.history: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=max(self.windows) + 1)
+
+    def decided_at_release(self) -> str | None:
+        """``"dilation failure"`` when the events alone make the trial a D, else None."""
+        return "dilation failure" if self.env._failure_mode(True) is not None else None
+
+    def decided(self) -> str | None:
+        """After a control step: ``"out of reach"`` or ``"at rest"`` when the verdict is decided, else None."""
+        env, sim = self.env, self.env.sim
+        if sim.psm1_holding or not sim.shunt_free or sim.jaw_angle("psm1") < JAW_CLOSED_THRESHOLD:
+            self.history.clear()  # never after the trial's end, but then nothing is decided
+            return None
+        if env._shunt_out_of_reach():
+            return "out of reach"
+        self.history.append((env._shunt_rim_points(), sim.vertex_positions().copy()))
+        if not self._still(min(self.windows)):  # cheap: the success test (a few ms) only once still
+            return None
+        result = env.shunt_enclosure()
+        if abs(result.min_winding - INSIDE_THRESHOLD) < EARLY_VERDICT_WINDING_MARGIN:
+            return None
+        return "at rest" if self._still(self.windows[0] if result.enclosed else self.windows[1]) else None
+
+    def _still(self, window: int) -> bool:
+        """Whether the last ``window`` steps' shunt rim and vessel stayed within the rest thresholds of now."""
+        if len(self.history) <= window:
+            return False
+        rim, vertices = self.history[-1]
+        return all(
+            np.linalg.norm(past_rim - rim, axis=1).max() <= EARLY_VERDICT_REST_M
+            and np.linalg.norm(past_vertices - vertices, axis=1).max() <= EARLY_VERDICT_VESSEL_REST_M
+            for past_rim, past_vertices in list(self.history)[-(window + 1) : -1]
+        )
+
+
+def _check_early_verdict(early_verdict: bool, task: str) -> bool:
+    early = check_bool("early_verdict", early_verdict)
+    if not early and task == "dilation":  # Dilation-v0 judges at once: it has no retract to run in full
+        raise ValueError("early_verdict=False applies to the envs that retract and settle before their verdict "
+                         f"(AVSI/Insertion-v0, AVSI/ShuntInsertion-v0); this env's task is {task!r}")  # fmt: skip
+    return early
 
 
 def _env_scene(scene: SceneSpec | None, shunt_od_mm: float, vessel_angle_deg: float,

@@ -30,6 +30,7 @@ class DilationEnv(AVSIEnv):
     ## Version history
     * v0: initial release. `tool_tracker_error_mm` added later, 0 by default (no change).
       `shunt_grasp` and `tool_tracking` added later, `"exact"` and `"renderer"` by default (no change).
+      `early_verdict` added later for the envs that retract before their verdict (here it must stay True: no change).
       `measure_jaw_offset()` (PSM1's calibration error, by its jaw in the camera's frame at the start)
       added later, with the scene's `jaw_cam` and named `psm*_wrist` geoms (physics and other renders unchanged).
     {_docs.VALIDATION_HISTORY}

@@ -23,7 +23,8 @@ class InsertionEnv(AVSIEnv):
     ## Episode end
     Once PSM2 has released the shunt and PSM1's jaw is open, the env retracts
     both arms (lift 15 mm, then home), lets the scene settle for 0.5 s and
-    applies the paper's success test: terminated. Truncated after
+    applies the paper's success test: terminated (with `early_verdict`, as
+    soon as that verdict is decided). Truncated after
     `time_limit_s` = 25 s or if the physics diverges.
 
     ## Info
@@ -39,6 +40,7 @@ class InsertionEnv(AVSIEnv):
       added later, with the scene's `jaw_cam` and named `psm*_wrist` geoms (physics and other renders unchanged).
     {_docs.VALIDATION_HISTORY}
     {_docs.TIME_LIMIT_HISTORY}
+    {_docs.EARLY_VERDICT_HISTORY}
     """
 
     task = "insertion"

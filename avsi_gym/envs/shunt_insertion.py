@@ -23,7 +23,8 @@ class ShuntInsertionEnv(AVSIEnv):
     The stage moves from `dilation` to `insertion` when PSM2's setpoint leaves
     its start by 5 mm, and to `release` when PSM2 opens its jaw. Once PSM1's
     jaw is open too, the env retracts both arms, settles 0.5 s and judges:
-    terminated. Truncated after `time_limit_s` = 30 s or on divergence.
+    terminated (with `early_verdict`, as soon as that verdict is decided).
+    Truncated after `time_limit_s` = 30 s or on divergence.
 
     A trial in which PSM1 closed its jaw but did not hold a dilated rim
     (pull below half of 2/3 of the diameter, or lost before the shunt was
@@ -41,6 +42,7 @@ class ShuntInsertionEnv(AVSIEnv):
       added later, with the scene's `jaw_cam` and named `psm*_wrist` geoms (physics and other renders unchanged).
     {_docs.VALIDATION_HISTORY}
     {_docs.TIME_LIMIT_HISTORY}
+    {_docs.EARLY_VERDICT_HISTORY}
     """
 
     task = "full"
