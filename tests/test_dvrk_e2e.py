@@ -176,7 +176,7 @@ def test_scripted_trials_in_a_row_against_the_simulator_each_get_a_fresh_episode
         assert summary["estimate"]["found"]  # the U-Net found the rim in the served image
         assert summary["episode"]["seed"] == SEED  # the dry run before moved nothing: its episode was kept
         verdict = wait_for(lambda: [v for v in verdicts if v["episode"] == summary["episode"]["episode"]], 30.0, "the simulator's verdict")[-1]
-        assert verdict["is_success"] is True and verdict["failure_mode"] is None and verdict["terminated"]
+        assert verdict["is_success"] is True and verdict["failure_mode"] is None and verdict["terminated"], verdict
         assert verdict["shunt_od_mm"] == pytest.approx(8.0)
         assert summary["verdict"] == verdict  # the runner read the same verdict
         assert "avsi-dvrk run: verdict: SUCCESS (the simulator's, episode" in out.stdout and f"log: {run_dir}" in out.stdout, out.stdout

@@ -136,8 +136,11 @@ class SimDvrk:
 
         # gym.make's TimeLimit must not cut a --time-limit-s longer than the registered 30 s short.
         steps = time_limit_steps(time_limit_s or ShuntInsertionEnv.default_time_limit_s, CONTROL_DT)
+        # early_verdict=False: the served verdict is the full retract and settle's, the simulator's own
+        # check of a run; a run against the server is paced by wall time, so the saving would be nothing.
         self.env = gym.make("AVSI/ShuntInsertion-v0", shunt_od_mm=shunt_od_mm, vessel_angle_deg=vessel_angle_deg,
-                            perception="oracle", time_limit_s=time_limit_s, max_episode_steps=steps)  # fmt: skip
+                            perception="oracle", time_limit_s=time_limit_s, max_episode_steps=steps,
+                            early_verdict=False)  # fmt: skip
         self.base = self.env.unwrapped
         self.env.reset(seed=seed)
         self.seed, self.prefix = seed, prefix.rstrip("/")
