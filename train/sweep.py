@@ -53,7 +53,6 @@ SWEEP_JSON = "sweep.json"
 CURVES_PNG = "sweep_curves.png"
 PER_RUN_OPTIONS = ("--out", "--resume", "--seed", "--hyperparams", "--no-progress")
 """Options the sweep sets for each run itself."""
-SIGNED = ("model.zip", "replay_buffer.pkl")
 T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
 """Student's t 97.5% quantiles for 1-10 degrees of freedom (beyond: 1.96 + 2.4/df, within 0.03)."""
 
@@ -126,9 +125,10 @@ def unpack(data: bytes, folder: Path) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
     with tarfile.open(fileobj=io.BytesIO(data), mode="r:gz") as tar:
         tar.extractall(tmp, filter="data")  # "data": no absolute paths, links out or devices
-    for name in SIGNED:
-        if (tmp / name).is_file():
-            sign_file(tmp / name)
+    run = residual.Run(tmp)
+    for path in (run.model, run.replay_buffer):  # what --resume verifies (residual.check_resumable)
+        if path.is_file():
+            sign_file(path)
     old = folder.with_name(folder.name + ".replaced")
     if folder.exists():
         folder.rename(old)

@@ -10,6 +10,7 @@ import copy
 import functools
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, replace
 from typing import Any
 
@@ -395,9 +396,13 @@ class AVSIEnv(gym.Env):
         expected = shrink_toward_prior(measured, self.noise.calibration_sigma, sigma)
         return replace(estimate, offset=measured, expected=expected)
 
-    def _settle(self, seconds: float) -> None:
+    def _settle(self, seconds: float, until: Callable[[], str | None] | None = None) -> str | None:
+        """Step the physics for ``seconds``; with ``until``, stop at the first step it answers (returned)."""
         for _ in range(int(round(seconds / self.control_dt))):
             self.sim.step(self.frame_skip)
+            if until is not None and (answer := until()):
+                return answer
+        return None
 
     def _run_scripted_dilation(self) -> None:
         """Insertion-v0 starts from the paper's dilation, run by the same primitives."""
@@ -517,12 +522,15 @@ class AVSIEnv(gym.Env):
 
         With ``early_verdict`` it ends as soon as the verdict is what the full retract and settle
         would give (:class:`VerdictWatch`); ``self.verdict_rule`` says which rule ended it."""
-        sim = self.sim
         watch = VerdictWatch(self) if self.early_verdict else None
-        self.verdict_rule = "full settle"
-        if watch is not None and (rule := watch.decided_at_release()):
-            self.verdict_rule = rule
-            return
+        decided = watch.decided if watch is not None else None
+        rule = watch.decided_at_release() if watch is not None else None
+        rule = rule or self._retract(decided) or self._settle(FINAL_SETTLE_S, until=decided)
+        self.verdict_rule = rule or "full settle"
+
+    def _retract(self, until: Callable[[], str | None] | None) -> str | None:
+        """Lift both arms clear of the vessel, then home; with ``until``, stop at the first step it answers (returned)."""
+        sim = self.sim
         lift = {n: sim.tip_pose(n)[:3, 3] + np.array([0.0, 0.0, RETRACT_LIFT]) for n in ARMS}
         home = {n: np.asarray(sim.arms[n].spec.start_position) - sim.arms[n].calibration_offset for n in ARMS}
         phases = [
@@ -535,14 +543,9 @@ class AVSIEnv(gym.Env):
             for name in ARMS:
                 self._apply_arm_action(name, actions[name])
             sim.step(self.frame_skip)
-            if watch is not None and (rule := watch.decided()):
-                self.verdict_rule = rule
-                return
-        for _ in range(int(round(FINAL_SETTLE_S / self.control_dt))):  # self._settle(FINAL_SETTLE_S), watched
-            sim.step(self.frame_skip)
-            if watch is not None and (rule := watch.decided()):
-                self.verdict_rule = rule
-                return
+            if until is not None and (answer := until()):
+                return answer
+        return None
 
     def _shunt_rim_points(self) -> np.ndarray:
         """The points of the shunt's leading rim that the success test judges (world, m)."""
