@@ -215,6 +215,7 @@ def plot_curves(summary: dict[str, Any], path: Path) -> None:
 
 def _run_local(specs: list[RunSpec], out: Path, passed: list[str], workers: int) -> None:
     def one(spec: RunSpec) -> None:
+        print(f"{spec.name}: training (its output: {out / spec.name}.log)", flush=True)
         train_in(out / spec.name, spec.argv(passed), out / f"{spec.name}.log")
         print(f"{spec.name}: finished ({out / spec.name})", flush=True)
 
@@ -235,6 +236,7 @@ def _run_ray(ray, specs: list[RunSpec], out: Path, passed: list[str], workers: i
             shipped.append(None)
     stream = run_tasks(ray, train_remote, [(s.argv(passed), p) for s, p in zip(specs, shipped)], num_cpus=cpus,
                        in_flight=workers, on_error=lambda k, exc: _noted(exc, specs[k]))  # fmt: skip
+    print(f"{len(specs)} runs sent to the cluster, {cpus} CPU(s) each; each comes back with its output in train.log", flush=True)
     with closing(stream):
         for k, packed in stream:
             unpack(packed, out / specs[k].name)
